@@ -1,0 +1,22 @@
+"""`helios` command line. Each command lives in its own module; heavy imports stay inside commands."""
+
+from __future__ import annotations
+
+from helios_lpr.cli import (  # noqa: F401  (importing registers the commands)
+    config_cmd,
+    demo_cmd,
+    describe_cmd,
+    evaluate_cmd,
+    mine_cmd,
+    overlap_cmd,
+    simulate_cmd,
+    train_cmd,
+)
+from helios_lpr.cli.app import app
+
+
+def main() -> None:
+    app()
+
+
+__all__ = ["app", "main"]

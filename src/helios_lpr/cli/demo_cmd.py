@@ -1,0 +1,1 @@
+"""`helios demo` (not written yet)."""

@@ -1,0 +1,1 @@
+"""`helios describe` (not written yet)."""

@@ -1,0 +1,1 @@
+"""`helios evaluate` (not written yet)."""

@@ -1,0 +1,1 @@
+"""`helios mine` (not written yet)."""

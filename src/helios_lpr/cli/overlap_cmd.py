@@ -1,0 +1,1 @@
+"""`helios overlap` (not written yet)."""

@@ -1,0 +1,1 @@
+"""`helios simulate` (not written yet)."""

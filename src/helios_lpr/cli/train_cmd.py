@@ -1,0 +1,1 @@
+"""`helios train` (not written yet)."""
