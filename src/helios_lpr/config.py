@@ -35,11 +35,11 @@ class SimConfig(Section):
 
 
 class OverlapConfig(Section):
-    voxel_m: float = 4.0  # Eq. 3 voxel delta
-    tau_factor: float = 1.5  # tau = tau_factor x voxel_m
-    gate_m: float = 200.0  # 2 x max range: farther pairs are 0 without computing
-    workers: int = 0  # 0 = os.cpu_count()
-    chunk_rows: int = 256
+    voxel_m: float = Field(4.0, gt=0)  # Eq. 3 voxel delta
+    tau_factor: float = Field(1.5, gt=0)  # tau = tau_factor x voxel_m
+    gate_m: float = Field(200.0, gt=0)  # 2 x max range: farther pairs (2-D pose distance) are 0
+    workers: int = Field(0, ge=0)  # threads; 0 = os.cpu_count()
+    chunk_rows: int = Field(64, ge=1)  # destination scans per work item (bounds the query memory)
 
 
 class MiningConfig(Section):
@@ -48,13 +48,17 @@ class MiningConfig(Section):
     negative_overlap: float = 0.0  # negative: overlap <= this (semi-positive in between)
     positive_distance_m: float = 10.0  # distance-based mining (paper's comparison)
     negative_distance_m: float = 50.0
+    # distance mining stores the d_pos..d_neg band with this overlap, so it lands in the semi class
+    distance_band_overlap: float = 0.25
 
     @model_validator(mode="after")
     def _ordered(self) -> MiningConfig:
-        if not self.negative_overlap < self.positive_overlap:
-            raise ValueError("mining.negative_overlap must be < mining.positive_overlap")
-        if not self.positive_distance_m < self.negative_distance_m:
-            raise ValueError("mining.positive_distance_m must be < mining.negative_distance_m")
+        if not 0 <= self.negative_overlap < self.positive_overlap <= 1:
+            raise ValueError("mining: need 0 <= negative_overlap < positive_overlap <= 1")
+        if not 0 < self.positive_distance_m < self.negative_distance_m:
+            raise ValueError("mining.positive_distance_m must be > 0 and < mining.negative_distance_m")
+        if not self.negative_overlap < self.distance_band_overlap <= self.positive_overlap:
+            raise ValueError("mining.distance_band_overlap must lie in (negative_overlap, positive_overlap]")
         return self
 
 
@@ -64,6 +68,8 @@ class ModelConfig(Section):
 
 
 class LossConfig(Section):
+    # helios: 0.8 TSAP + 0.1 GT(q,p,s) + 0.1 GT(q,s,n); tsap: TSAP only; tsap_all: TSAP on (p,n), (p,s)
+    # and (s,n); triplet_*: TSAP + fixed-margin triplets on (s,n), (p,s) or both (paper Table IV).
     kind: Literal[
         "helios", "tsap", "tsap_all", "triplet_sn", "triplet_ps", "triplet_both", "lazy_quadruplet",
         "batch_hard_triplet",
@@ -71,9 +77,10 @@ class LossConfig(Section):
     weights: Literal["code", "paper"] = "code"  # code: 0.8/0.1/0.1, paper: 1/0.1/0.1
     tsap_tau: float = 0.01
     tsap_positives: int = 4
-    margin_ps: float = 0.02  # m1
-    margin_sn: float = 0.19  # m2
-    triplet_margin: float = 0.2  # plain-triplet ablations and batch-hard baselines
+    margin_ps: float = 0.02  # m1; also the fixed margin of the triplet_ps / triplet_both ablations
+    margin_sn: float = 0.19  # m2; also the fixed margin of the triplet_sn / triplet_both ablations
+    overlap_beta: float = 1.718281828459045  # beta = e - 1 in OV(x) = log(beta x + 1)
+    triplet_margin: float = 0.2  # batch-hard triplet and quadruplet baselines
 
 
 class TrainConfig(Section):
@@ -85,22 +92,35 @@ class TrainConfig(Section):
     batch_size: int = 2048
     chunk_size: int = 64  # multistage backprop chunk
     val_every: int = 1
+    val_batch_size: int = 64
     seed: int = 0
     workers: int = 0
     device: str = "auto"  # auto | cpu | cuda
-    amp: bool = True  # mixed precision, GPU only
+    amp: bool = True  # bfloat16 autocast, GPU only
     augment: bool = True
-    max_minutes: float | None = None  # wall-clock budget; stops cleanly after the running epoch
+    block_scale: list[float] = Field(default_factory=lambda: [0.02, 0.1])  # block removal area fraction
+    checkpoint_every_steps: int = 50  # last.safetensors also mid-epoch, so --resume loses little work
+    max_minutes: float | None = None  # wall-clock budget; ends the epoch at the next step, then stops
+
+    @model_validator(mode="after")
+    def _positive(self) -> TrainConfig:
+        if self.batch_size < 2 or self.chunk_size < 1 or self.epochs < 1:
+            raise ValueError("train.batch_size must be >= 2, train.chunk_size and train.epochs >= 1")
+        if self.checkpoint_every_steps < 1 or self.val_every < 1:
+            raise ValueError("train.checkpoint_every_steps and train.val_every must be >= 1")
+        return self
 
 
 class EvalConfig(Section):
-    positive_overlap: float = 0.5  # 0.8 for the homogeneous protocol
-    top_k: int = 30
-    intra_exclude_s: float = 30.0
-    intra_warmup_s: float = 90.0
-    intra_min_database: int = 30
+    positive_overlap: float = Field(0.5, ge=0.0, lt=1.0)  # true neighbour: > this; 0.8 homogeneous
+    top_k: int = Field(30, ge=1)
+    intra_exclude_s: float = Field(30.0, ge=0.0)  # intra database: scans older than t - this
+    intra_warmup_s: float = Field(90.0, ge=0.0)  # intra: no queries in the first seconds
+    intra_min_database: int = Field(30, ge=1)  # intra: skip a query with a smaller database
     database_sensors: list[str] = Field(default_factory=lambda: ["Ouster", "Aeva"])
-    batch_size: int = 32
+    batch_size: int = 32  # scans per describe() call when descriptors are computed
+    retrieval_index: Literal["flat", "hnsw", "ivf"] = "flat"  # flat = exact (the protocol)
+    retrieval_metric: Literal["l2", "ip"] = "l2"  # ip for descriptors compared by inner product
 
 
 class HeliosConfig(Section):

@@ -1,0 +1,163 @@
+"""Inference time per 8192-point scan of helios-s and helios on CPU threads (or a CUDA GPU).
+
+Measures, in the same run and on the same scans: the default sparse-conv algorithm ("auto": gather-GEMM or
+grouped pairs), each fast algorithm alone, and the naive one-loop-per-kernel-offset reference; prints
+ms per scan (batch 1, median over repeats), the share of time spent in sparse convolutions (kernel maps
+included), attention and aggregation, and the speed-up ratio naive / auto.
+
+    python benchmarks/inference.py                     # 2 threads, real samples if present, else synthetic
+    python benchmarks/inference.py --threads 1 --repeats 10 --models helios-s
+    python benchmarks/inference.py --device cuda       # on a GPU machine
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from helios_lpr.model import build_model
+from helios_lpr.model.describe import to_model_input
+from helios_lpr.model.sparse import SparseConv, SparseConvTranspose, set_conv_algorithm
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+SAMPLES = [("helipr_avia/000000.bin", "helipr-avia"), ("helipr_aeva/000000.bin", "helipr-aeva"),
+           ("kitti/hdl64_000000.bin", "kitti")]
+
+
+def synthetic_scan(rng: np.random.Generator, n: int = 8192, radius_m: float = 80.0) -> np.ndarray:
+    """(n, 3) metres: ground, two building faces and poles around the sensor (a street-like scene)."""
+    k = n // 3
+    r = radius_m * np.sqrt(rng.uniform(0.005, 1, k))
+    a = rng.uniform(-np.pi, np.pi, k)
+    ground = np.stack([r * np.cos(a), r * np.sin(a), -1.8 + rng.normal(0, 0.05, k)], 1)
+    t = rng.uniform(-radius_m, radius_m, k)
+    walls = np.stack([t, rng.choice([-12.0, 15.0], k) + rng.normal(0, 0.1, k), rng.uniform(-1.8, 8, k)], 1)
+    m = n - 2 * k
+    centres = rng.uniform(-radius_m / 2, radius_m / 2, (20, 2))[rng.integers(0, 20, m)]
+    poles = np.concatenate([centres + rng.normal(0, 0.3, (m, 2)), rng.uniform(-1.8, 8, (m, 1))], 1)
+    return np.concatenate([ground, walls, poles])
+
+
+def load_scans(rng: np.random.Generator) -> tuple[list[torch.Tensor], list[str]]:
+    """Benchmark-unit inputs (8192 points each): the real samples if readable, else 3 synthetic scans."""
+    scans, names = [], []
+    try:
+        from helios_lpr.io import load_scan
+
+        for rel, fmt in SAMPLES:
+            if (REAL / rel).is_file():
+                scans.append(load_scan(REAL / rel, fmt))
+                names.append(rel)
+    except (ImportError, ValueError) as exc:  # readers missing or a file unreadable: fall back
+        print(f"real samples unavailable ({exc}); using synthetic scans")
+        scans, names = [], []
+    if not scans:
+        scans = [synthetic_scan(rng) for _ in range(3)]
+        names = [f"synthetic{i}" for i in range(3)]
+    return [torch.from_numpy(to_model_input(s, rng)) for s in scans], names
+
+
+class StageTimer:
+    """Wall time inside modules of given kinds (forward pre/post hooks; outermost call only)."""
+
+    def __init__(self, model: torch.nn.Module, kinds: dict[str, tuple[type, ...]], sync) -> None:
+        self.totals: dict[str, float] = defaultdict(float)
+        self._start: dict[int, float] = {}
+        self._sync = sync
+        self._handles = []
+        for module in model.modules():
+            for name, types in kinds.items():
+                if isinstance(module, types):
+                    self._handles.append(module.register_forward_pre_hook(self._pre))
+                    self._handles.append(module.register_forward_hook(self._post(name)))
+
+    def _pre(self, module, args) -> None:
+        self._sync()
+        self._start[id(module)] = time.perf_counter()
+
+    def _post(self, name: str):
+        def hook(module, args, output) -> None:
+            self._sync()
+            self.totals[name] += time.perf_counter() - self._start.pop(id(module))
+
+        return hook
+
+    def remove(self) -> None:
+        for h in self._handles:
+            h.remove()
+
+
+def time_model(model, scans, repeats: int, sync) -> float:
+    """Median ms per scan, batch 1, over ``repeats`` passes over the scans (one warm-up pass first)."""
+    with torch.inference_mode():
+        for s in scans:
+            model([s])
+        times = []
+        for _ in range(repeats):
+            for s in scans:
+                sync()
+                start = time.perf_counter()
+                model([s])
+                sync()
+                times.append(time.perf_counter() - start)
+    return 1000 * statistics.median(times)
+
+
+def stage_shares(model, scans, sync) -> dict[str, float]:
+    from helios_lpr.model.aggregation import SALAD
+    from helios_lpr.model.attention import LocalSphericalAttention
+
+    kinds = {"sparse conv": (SparseConv, SparseConvTranspose), "attention": (LocalSphericalAttention,),
+             "aggregation": (SALAD,)}
+    timer = StageTimer(model, kinds, sync)
+    with torch.inference_mode():
+        start = time.perf_counter()
+        for s in scans:
+            model([s])
+        sync()
+        total = time.perf_counter() - start
+    timer.remove()
+    return {name: timer.totals[name] / total for name in kinds}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--models", nargs="+", default=["helios-s", "helios"])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--skip-naive", action="store_true", help="only the fast algorithms")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    rng = np.random.default_rng(0)
+    scans, names = load_scans(rng)
+    scans = [s.to(device) for s in scans]
+    print(f"device {device}, threads {torch.get_num_threads()}, scans: {', '.join(names)}")
+    algorithms = ["auto", "gemm", "grouped"] + ([] if args.skip_naive else ["naive"])
+    for name in args.models:
+        torch.manual_seed(0)
+        model = build_model(name).to(device).eval()
+        row = {}
+        for algorithm in algorithms:
+            set_conv_algorithm(model, algorithm)
+            row[algorithm] = time_model(model, scans, args.repeats, sync)
+        set_conv_algorithm(model, "auto")
+        shares = stage_shares(model, scans, sync)
+        timings = ", ".join(f"{a} {ms:.1f}" for a, ms in row.items())
+        share_text = ", ".join(f"{k} {100 * v:.0f} %" for k, v in shares.items())
+        print(f"{name:9s} ms/scan: {timings}")
+        print(f"{'':9s} share of auto: {share_text}")
+        if "naive" in row:
+            print(f"{'':9s} ratio naive / auto: {row['naive'] / row['auto']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,199 @@
+"""The benchmark's ``helipr_validation_db.pickle`` / ``helipr_validation_query.pickle`` (PROTOCOL.md 1.5).
+
+Layout written by the benchmark's ``generate_test_sets.py``:
+- db pickle: list, one per database folder (sorted names), of ``{i: {"query": relpath, "x", "y"}}``;
+- query pickle: list, one per query folder (sorted), of ``{i: {"query", "x", "y", k: [j, ...]}}`` where
+  ``k`` indexes the database list and ``j`` are that folder's rows with overlap > 0.5.
+``relpath`` is ``<runs_folder><Place><NN>-<Sensor>/LiDAR/<timestamp_ns>.bin``.
+
+`read_benchmark_pickles` turns them into a `Location` plus a 0/1 overlap matrix (1 = true neighbour), so
+`evaluate` runs on them unchanged; only the > 0.5 relation survives, so use ``positive_overlap`` < 1 and
+keep in mind that the 0.8 homogeneous threshold cannot be applied to these files.
+Both files are read through a restricted unpickler (builtins and NumPy scalars only).
+"""
+
+from __future__ import annotations
+
+import pickle
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from helios_lpr.types import FolderName, Location, Sequence
+
+# (module, name) pairs a benchmark pickle may reference: NumPy scalars from pandas rows.
+_ALLOWED_GLOBALS = {
+    ("numpy.core.multiarray", "scalar"),
+    ("numpy._core.multiarray", "scalar"),
+    ("numpy", "dtype"),
+}
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    def __init__(self, file, path: Path):
+        super().__init__(file)
+        self._path = path
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _ALLOWED_GLOBALS:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(
+            f"{self._path}: refusing to load {module}.{name} (only builtins and NumPy scalars are "
+            "allowed in benchmark pickles)"
+        )
+
+
+def load_pickle(path: str | Path) -> Any:
+    """Read a pickle that may hold only builtins and NumPy scalars; anything else raises."""
+    try:  # the shared restricted unpickler of helios_lpr.io, when present
+        from helios_lpr.io import safe_load_pickle  # type: ignore[attr-defined]
+    except ImportError:
+        safe_load_pickle = None
+    if safe_load_pickle is not None:
+        return safe_load_pickle(path)
+    path = Path(path)
+    try:
+        with path.open("rb") as handle:
+            return _RestrictedUnpickler(handle, path).load()
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc}") from exc
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError) as exc:
+        raise ValueError(f"{path}: not a valid benchmark pickle ({exc})") from exc
+
+
+@dataclass
+class BenchmarkOverlap:
+    """An OverlapMatrix-shaped 0/1 matrix: rows = query global index, cols = database global index."""
+
+    matrix: sp.csr_matrix
+    names: list[str]
+    counts: list[int]
+
+
+@dataclass
+class BenchmarkSets:
+    location: Location
+    overlap: BenchmarkOverlap
+    database_folders: list[str]
+    query_folders: list[str]
+    pairs: list[tuple[str, str]] = field(default_factory=list)  # every (database, query) combination
+
+
+def _entries(sets: Any, path: Path, what: str) -> list[dict[int, dict]]:
+    if not isinstance(sets, list) or not all(isinstance(s, dict) for s in sets):
+        raise ValueError(f"{path}: expected a list of dicts (one per {what} folder), "
+                         f"got {type(sets).__name__}")
+    for s in sets:
+        if sorted(s) != list(range(len(s))):
+            raise ValueError(f"{path}: a {what} set is not keyed 0..n-1")
+        for i, row in s.items():
+            if not isinstance(row, dict) or not {"query", "x", "y"} <= set(row):
+                raise ValueError(f"{path}: {what} entry {i} lacks 'query', 'x' or 'y'")
+    return sets
+
+
+def _folder_of(entries: dict[int, dict], path: Path) -> str:
+    folders = {Path(str(row["query"])).parts[-3] for row in entries.values()}
+    if len(folders) != 1:
+        raise ValueError(f"{path}: one set mixes folders {sorted(folders)}")
+    name = folders.pop()
+    FolderName.parse(name)  # raises on a malformed folder name
+    return name
+
+
+def _sequence(name: str, entries: dict[int, dict], root: Path) -> Sequence:
+    rows = [entries[i] for i in range(len(entries))]
+    paths = [root / str(r["query"]) for r in rows]
+    try:
+        stamps = np.array([int(p.stem) for p in paths], dtype=np.int64)
+    except ValueError as exc:
+        raise ValueError(f"{name}: scan file names must be integer nanosecond stamps ({exc})") from exc
+    positions = np.array([[float(r["x"]), float(r["y"])] for r in rows], dtype=np.float64)
+    return Sequence(name, root / name, paths, stamps, positions.reshape(-1, 2))
+
+
+def read_benchmark_pickles(db_path: str | Path, query_path: str | Path,
+                           root: str | Path = ".") -> BenchmarkSets:
+    """Location + true-neighbour matrix from the benchmark's pickles; ``root`` prefixes the relpaths."""
+    db_path, query_path, root = Path(db_path), Path(query_path), Path(root)
+    db_sets = _entries(load_pickle(db_path), db_path, "database")
+    query_sets = _entries(load_pickle(query_path), query_path, "query")
+    db_names = [_folder_of(s, db_path) for s in db_sets]
+    query_names = [_folder_of(s, query_path) for s in query_sets]
+    sequences: dict[str, Sequence] = {}
+    for name, entries in [*zip(db_names, db_sets, strict=True),
+                          *zip(query_names, query_sets, strict=True)]:
+        seq = _sequence(name, entries, root)
+        if name in sequences and not np.array_equal(sequences[name].timestamps_ns, seq.timestamps_ns):
+            raise ValueError(f"{name} is listed in both pickles with different scans")
+        sequences[name] = seq
+    places = {FolderName.parse(n).place for n in sequences}
+    if len(places) != 1:
+        raise ValueError(f"the pickles mix places {sorted(places)}")
+    location = Location(places.pop(), [sequences[n] for n in sorted(sequences)])
+    rows, cols = [], []
+    for name, entries in zip(query_names, query_sets, strict=True):
+        q0 = location.slice_of(name).start
+        for i, row in entries.items():
+            for k, db_name in enumerate(db_names):
+                if k not in row:
+                    raise ValueError(f"{query_path}: {name} entry {i} has no neighbour list {k} "
+                                     f"(database {db_name})")
+                js = np.asarray(row[k], dtype=np.int64)
+                if js.size and (js.min() < 0 or js.max() >= len(db_sets[k])):
+                    raise ValueError(f"{query_path}: {name} entry {i} lists rows outside {db_name}")
+                rows.append(np.full(js.size, q0 + i))
+                cols.append(location.slice_of(db_name).start + js)
+    n = len(location)
+    r = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+    c = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+    matrix = sp.csr_matrix((np.ones(r.size, np.float32), (r, c)), shape=(n, n))
+    matrix.sum_duplicates()
+    matrix.data[:] = 1.0
+    overlap = BenchmarkOverlap(matrix, location.names, [len(s) for s in location.sequences])
+    pairs = [(d, q) for d in db_names for q in query_names]
+    return BenchmarkSets(location, overlap, db_names, query_names, pairs)
+
+
+def write_benchmark_pickles(location: Location, overlap: Any, database_folders: Iterable[str],
+                            query_folders: Iterable[str], out_dir: str | Path,
+                            threshold: float = 0.5,
+                            runs_folder: str = "data_validation/") -> tuple[Path, Path]:
+    """Write the two pickles as ``generate_test_sets.py`` does (builtins only), for the benchmark's
+    own evaluators. ``overlap``: OverlapMatrix or (N, N) matrix, rows = query, cols = database."""
+    matrix = sp.csr_matrix(getattr(overlap, "matrix", overlap), dtype=np.float32)
+    if matrix.shape != (len(location), len(location)):
+        raise ValueError(f"overlap shape {matrix.shape} != ({len(location)}, {len(location)})")
+    db_names = sorted(database_folders)
+    query_names = sorted(query_folders)
+
+    def entries(name: str) -> dict[int, dict]:
+        seq = location.sequences[location.names.index(name)]
+        return {i: {"query": f"{runs_folder}{name}/LiDAR/{int(t)}.bin",
+                    "x": float(seq.positions_m[i, 0]), "y": float(seq.positions_m[i, 1])}
+                for i, t in enumerate(seq.timestamps_ns)}
+
+    db_sets = [entries(n) for n in db_names]
+    query_sets = []
+    for name in query_names:
+        sets = entries(name)
+        block_rows = matrix[location.slice_of(name)]
+        for k, db_name in enumerate(db_names):
+            block = (block_rows[:, location.slice_of(db_name)] > threshold).tocsr()  # (Q, M)
+            for i in sets:
+                sets[i][k] = sorted(block.indices[block.indptr[i] : block.indptr[i + 1]].tolist())
+        query_sets.append(sets)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    db_file, query_file = out_dir / "helipr_validation_db.pickle", out_dir / "helipr_validation_query.pickle"
+    for path, obj in ((db_file, db_sets), (query_file, query_sets)):
+        with path.open("wb") as handle:
+            pickle.dump(obj, handle, protocol=pickle.HIGHEST_PROTOCOL)
+    return db_file, query_file
+
+
+__all__ = ["BenchmarkSets", "load_pickle", "read_benchmark_pickles", "write_benchmark_pickles"]

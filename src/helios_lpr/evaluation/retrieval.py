@@ -1,0 +1,218 @@
+"""Nearest-neighbour retrieval of global descriptors (PROTOCOL.md 4.2: exact Euclidean, k = 30).
+
+Every retriever has ``search(db (M, D), queries (Q, D), k) -> (indices (Q, k'), distances (Q, k'))`` with
+``k' = min(k, M)``, rows sorted by (distance, database index), so equal distances always come out in
+database order whatever the backend. Distances are "smaller is closer": squared L2 for ``metric="l2"``,
+the negated inner product for ``metric="ip"``.
+
+- `FaissRetriever(index="flat")`: exact (faiss IndexFlatL2 / IndexFlatIP), the default of the protocol.
+- `FaissRetriever(index="hnsw" | "ivf")`: approximate, for very large databases; measure its recall
+  against the exact one with `approximate_recall`.
+- `BruteForceRetriever`: plain numpy in float64, the reference the tests compare faiss with.
+
+Handcrafted methods with their own distance (Scan Context's column-shift cosine) pass any object with a
+``search`` method of the same signature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+Metric = Literal["l2", "ip"]
+IndexKind = Literal["flat", "hnsw", "ivf"]
+
+
+@runtime_checkable
+class Retriever(Protocol):
+    def search(self, db: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def check_descriptors(array: np.ndarray, where: str) -> np.ndarray:
+    """(N, D) finite float array -> C-contiguous float32; raises ValueError naming ``where`` otherwise."""
+    array = np.asarray(array)
+    if array.ndim != 2:
+        raise ValueError(f"{where}: descriptors must be a 2-D (N, D) array, got shape {array.shape}")
+    if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
+        raise ValueError(f"{where}: descriptors must be real numbers, got dtype {array.dtype}")
+    finite = np.isfinite(array).all(axis=1)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        raise ValueError(
+            f"{where}: {bad.size} descriptor row(s) contain NaN or inf (first rows: {bad[:5].tolist()})"
+        )
+    return np.ascontiguousarray(array, dtype=np.float32)
+
+
+def _check_search_args(db: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    db = check_descriptors(db, "retrieval database")
+    queries = check_descriptors(queries, "retrieval queries")
+    if db.shape[1] != queries.shape[1]:
+        raise ValueError(
+            f"retrieval: database dimension {db.shape[1]} != query dimension {queries.shape[1]}"
+        )
+    if len(db) == 0:
+        raise ValueError("retrieval: the database is empty")
+    if k < 1:
+        raise ValueError(f"retrieval: k must be >= 1, got {k}")
+    return db, queries
+
+
+def sort_neighbours(indices: np.ndarray, distances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sort each row by (distance, index): the deterministic tie rule of every retriever."""
+    order = np.lexsort((indices, distances), axis=-1)  # the last key (distance) is the primary one
+    return (
+        np.take_along_axis(indices, order, axis=1).astype(np.int64),
+        np.take_along_axis(distances, order, axis=1),
+    )
+
+
+def rerank_exact(
+    db: np.ndarray, queries: np.ndarray, candidates: np.ndarray, metric: Metric, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Recompute the distances of (Q, C) candidate indices in float64 and keep the k best by (distance, index).
+
+    BLAS-based distances depend on the kernel path (faiss switches at 20 queries); recomputing the few
+    candidates directly makes equal descriptors tie exactly, so the tie rule is backend-independent.
+    """
+    rows = max(1, int(_RERANK_BYTES // max(1, candidates.shape[1] * db.shape[1] * 8)))
+    out_i, out_d = [], []
+    for start in range(0, len(queries), rows):
+        cand_idx = candidates[start : start + rows]
+        valid = cand_idx >= 0
+        cand = db[np.where(valid, cand_idx, 0)].astype(np.float64)  # (q, C, D)
+        q = queries[start : start + rows].astype(np.float64)[:, None, :]  # (q, 1, D)
+        if metric == "l2":
+            dist = ((cand - q) ** 2).sum(axis=2)  # (q, C)
+        else:
+            dist = -(cand * q).sum(axis=2)  # (q, C)
+        dist = np.where(valid, dist, np.inf)
+        idx = np.where(valid, cand_idx, np.iinfo(np.int64).max).astype(np.int64)
+        idx, dist = sort_neighbours(idx, dist)
+        idx, dist = idx[:, :k], dist[:, :k]
+        out_i.append(np.where(np.isfinite(dist), idx, -1))
+        out_d.append(dist.astype(np.float32))
+    if not out_i:
+        return np.zeros((0, k), np.int64), np.zeros((0, k), np.float32)
+    return np.concatenate(out_i), np.concatenate(out_d)
+
+
+_RERANK_BYTES = 32 * 2**20  # working-set cap of the float64 re-rank
+
+
+@dataclass
+class BruteForceRetriever:
+    """Exact top-k in numpy (BLAS distances, then the exact re-rank): the reference for faiss."""
+
+    metric: Metric = "l2"
+    chunk_rows: int = 256
+    tie_margin: int = 8
+
+    def search(self, db: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        db, queries = _check_search_args(db, queries, k)
+        k = min(k, len(db))
+        k_ask = min(len(db), k + self.tie_margin)
+        db_sq = (db.astype(np.float64) ** 2).sum(axis=1)  # (M,)
+        out_i, out_d = [], []
+        for start in range(0, len(queries), self.chunk_rows):
+            q = queries[start : start + self.chunk_rows]
+            if self.metric == "l2":
+                dist = db_sq[None, :] - 2.0 * (q @ db.T)  # (Q, M); |q|^2 is constant per row
+            else:
+                dist = -(q @ db.T)  # (Q, M)
+            cand = np.argpartition(dist, k_ask - 1, axis=1)[:, :k_ask]  # (Q, k_ask), unordered
+            idx, d = rerank_exact(db, q, cand, self.metric, k)
+            out_i.append(idx)
+            out_d.append(d)
+        return np.concatenate(out_i), np.concatenate(out_d)
+
+
+@dataclass
+class FaissRetriever:
+    """faiss search; ``index="flat"`` is exact, ``"hnsw"`` / ``"ivf"`` are approximate.
+
+    hnsw_m, ef_construction, ef_search: HNSW graph degree and build/search breadth (larger = closer to
+    exact, slower). HNSW insertion is multi-threaded, so its graph (not the flat results) may vary
+    with the thread count.
+    nlist, nprobe: IVF cells (default ~4 sqrt(M)) and cells visited per query.
+    seed: k-means seed of the IVF training.
+    tie_margin: extra neighbours asked from faiss so that ties at the k-th place are resolved by
+    database index (`rerank_exact`), not by faiss's heap order.
+    """
+
+    metric: Metric = "l2"
+    index: IndexKind = "flat"
+    hnsw_m: int = 32
+    ef_construction: int = 80
+    ef_search: int = 128
+    nlist: int | None = None
+    nprobe: int = 16
+    seed: int = 1234
+    tie_margin: int = 8
+
+    def build(self, db: np.ndarray):
+        """The faiss index over ``db`` (M, D); reuse it with `search_index` for many query batches."""
+        import faiss
+
+        db = check_descriptors(db, "retrieval database")
+        dim = db.shape[1]
+        faiss_metric = faiss.METRIC_L2 if self.metric == "l2" else faiss.METRIC_INNER_PRODUCT
+        if self.index == "flat":
+            index = faiss.IndexFlatL2(dim) if self.metric == "l2" else faiss.IndexFlatIP(dim)
+        elif self.index == "hnsw":
+            index = faiss.IndexHNSWFlat(dim, self.hnsw_m, faiss_metric)
+            index.hnsw.efConstruction = self.ef_construction
+            index.hnsw.efSearch = self.ef_search
+        elif self.index == "ivf":
+            nlist = self.nlist or max(1, min(len(db) // 39, int(4 * np.sqrt(len(db)))))
+            quantizer = faiss.IndexFlatL2(dim) if self.metric == "l2" else faiss.IndexFlatIP(dim)
+            index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss_metric)
+            index.cp.seed = self.seed
+            index.train(db)
+            index.nprobe = min(self.nprobe, nlist)
+        else:
+            raise ValueError(f"unknown faiss index kind {self.index!r} (flat, hnsw, ivf)")
+        index.add(db)  # faiss's Python wrapper keeps the IVF quantizer alive with the index
+        return index
+
+    def search_index(
+        self, index, queries: np.ndarray, k: int, db: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Search a prebuilt index; pass ``db`` to apply the exact re-rank (always done by `search`)."""
+        queries = check_descriptors(queries, "retrieval queries")
+        if queries.shape[1] != index.d:
+            raise ValueError(
+                f"retrieval: query dimension {queries.shape[1]} != index dimension {index.d}"
+            )
+        k = min(k, index.ntotal)
+        k_ask = min(index.ntotal, k + self.tie_margin)
+        distances, indices = index.search(queries, k_ask)  # (Q, k_ask) each
+        if db is not None:
+            return rerank_exact(db, queries, indices, self.metric, k)
+        if self.metric == "ip":
+            distances = -distances
+        distances = np.where(indices < 0, np.inf, distances)  # approximate: fewer than k found
+        indices, distances = sort_neighbours(np.where(indices < 0, np.iinfo(np.int64).max, indices),
+                                             distances)
+        indices = np.where(np.isfinite(distances), indices, -1)
+        return indices[:, :k], distances[:, :k].astype(np.float32)
+
+    def search(self, db: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        db, queries = _check_search_args(db, queries, k)
+        return self.search_index(self.build(db), queries, k, db=db)
+
+
+def make_retriever(metric: Metric = "l2", index: IndexKind = "flat", **options) -> Retriever:
+    """The retriever of an `EvalConfig` (``retrieval_index``, ``retrieval_metric``)."""
+    return FaissRetriever(metric=metric, index=index, **options)
+
+
+def approximate_recall(
+    exact: tuple[np.ndarray, np.ndarray], approx: tuple[np.ndarray, np.ndarray], n: int = 1
+) -> float:
+    """Fraction of queries whose exact top-1 is among the approximate top-n (recall@n vs exact)."""
+    exact_top1 = exact[0][:, :1]  # (Q, 1)
+    found = (approx[0][:, :n] == exact_top1).any(axis=1)
+    return float(found.mean())

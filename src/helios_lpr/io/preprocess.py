@@ -1,0 +1,148 @@
+"""Benchmark preprocessing: crop at 100 m, exactly 8192 points, metres / 100, intensity to [0, 1].
+
+Follows the HeLiPR toolbox steps 3, 5 and 6 of PROTOCOL.md 1.2 (undistortion, the Livox FOV crop and
+keyframing happen before, on raw records and poses):
+
+- crop: keep points with 3-D range <= ``max_range_m``;
+- target-size voxel filter: start at v = 1.001 m; while fewer than ``n_points`` voxels, v -= 0.002 m
+  (below 0.01 m the cloud is left unfiltered); then while more than ``n_points``, v += 0.002 m. A
+  voxel (index ``floor(p / v)``) becomes its xyz centroid with the mean intensity. If the result is
+  short, it is padded with original points drawn with replacement from the caller's
+  ``np.random.Generator`` (the authors seed with wall-clock time; we make it reproducible);
+- normalise: intensity I -> (I - I_min) / (S - I_min), and 1 where I > S, with S = 256 for raw 8-bit
+  intensities (the toolbox) or S = 1 for intensities already in [0, 1] (what ``load_scan`` returns);
+  xyz / 100.
+
+Differences from the toolbox, on purpose: the output rows are sorted (x, then y, z, intensity)
+instead of hash-map order, so the same input and seed give the same file byte for byte.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from helios_lpr.geometry import VoxelCounter, voxel_centroids
+
+START_VOXEL_M = 1.001
+VOXEL_STEP_M = 0.002
+MIN_FILTER_VOXEL_M = 0.01  # below this the toolbox leaves the cloud unfiltered
+RAW_INTENSITY_FULL_SCALE = 256.0
+
+
+def crop_range(points: np.ndarray, max_range_m: float = 100.0) -> np.ndarray:
+    """(N, C>=3) points -> the rows with 3-D range <= ``max_range_m`` (order kept)."""
+    xyz = np.asarray(points[:, :3], dtype=np.float64)
+    keep = np.einsum("ij,ij->i", xyz, xyz) <= max_range_m**2
+    return points[keep]
+
+
+def normalize_intensity(
+    intensity: np.ndarray, full_scale: float = RAW_INTENSITY_FULL_SCALE
+) -> np.ndarray:
+    """(N,) intensities -> (N,) float64 in [0, 1]: (I - I_min) / (S - I_min), 1 where I > S.
+
+    ``full_scale`` S is 256 for raw 8-bit intensities (toolbox ``normalizePointCloud``) and 1 for
+    values already in [0, 1]. When I_min >= S every point is at or above full scale and gets 1.
+    """
+    values = np.asarray(intensity, dtype=np.float64)
+    if len(values) == 0:
+        return values.copy()
+    i_min = float(values.min())
+    if i_min >= full_scale:
+        return np.ones_like(values)
+    out = (values - i_min) / (full_scale - i_min)
+    out[values > full_scale] = 1.0
+    return out
+
+
+def voxel_size_for(xyz: np.ndarray, n_points: int = 8192) -> float | None:
+    """The toolbox's voxel-size search: the voxel edge in metres, or None when it ends unfiltered.
+
+    Voxel sizes are ``1.001 + 0.002 k`` for integer k (computed from k, not by repeated addition, so
+    no rounding drift). Fewer input points than ``n_points`` means the downward search runs out:
+    None.
+    """
+    if len(xyz) < n_points:
+        return None
+    counter = VoxelCounter(xyz)
+    k = 0
+    count = counter.count(_voxel_m(k))
+    while count < n_points:  # downward: finer voxels until there are enough
+        k -= 1
+        if _voxel_m(k) < MIN_FILTER_VOXEL_M:
+            count = len(xyz)  # unfiltered; len(xyz) >= n_points ends the loop
+            break
+        count = counter.count(_voxel_m(k))
+    while count > n_points:  # upward: coarser voxels until there are few enough
+        k += 1
+        count = counter.count(_voxel_m(k))
+    voxel_m = _voxel_m(k)
+    return None if voxel_m < MIN_FILTER_VOXEL_M else voxel_m
+
+
+def _voxel_m(k: int) -> float:
+    return START_VOXEL_M + VOXEL_STEP_M * k
+
+
+def downsample_to_size(
+    points: np.ndarray, rng: np.random.Generator, n_points: int = 8192
+) -> np.ndarray:
+    """(N, 4) points -> (n_points, 4) float64: toolbox voxel search, then padding with original
+    points.
+
+    Raises ValueError for an empty cloud (nothing to pad with). Rows are sorted by x, y, z,
+    intensity.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 4:
+        raise ValueError(f"expected (N, 4) points, got shape {points.shape}")
+    if len(points) == 0:
+        raise ValueError("cannot downsample an empty cloud to a fixed size")
+    voxel_m = voxel_size_for(points[:, :3], n_points)
+    sampled = points if voxel_m is None else voxel_centroids(points, voxel_m)
+    if len(sampled) < n_points:  # short: append original points chosen with replacement
+        extra = rng.integers(0, len(points), size=n_points - len(sampled))
+        sampled = np.concatenate([sampled, points[extra]], axis=0)
+    return sampled[np.lexsort(sampled.T[::-1])]  # lexsort's last key is primary: x, y, z, intensity
+
+
+def to_benchmark(
+    points_m: np.ndarray,
+    rng: np.random.Generator,
+    max_range_m: float = 100.0,
+    n_points: int = 8192,
+    scale_m: float = 100.0,
+    intensity_full_scale: float = RAW_INTENSITY_FULL_SCALE,
+    source: str | None = None,
+) -> np.ndarray:
+    """(N, 3|4) sensor-frame points in metres -> (n_points, 4) float32 benchmark scan (xyz /
+    scale_m).
+
+    Steps: crop at ``max_range_m``, toolbox target-size downsampling (padding short clouds with
+    original points drawn from ``rng``), intensity normalisation, xyz / ``scale_m``. Without an
+    intensity column every intensity is 0. ``intensity_full_scale``: 256 for raw 8-bit intensities
+    (the toolbox), 1.0 for intensities in [0, 1] such as ``load_scan`` output.
+
+    Raises ValueError (naming ``source`` when given) for non-finite values or when no point lies
+    within ``max_range_m``. A cloud with fewer than ``n_points`` points after the crop is padded, as
+    the toolbox does, never dropped.
+    """
+    where = f"{source}: " if source else ""
+    points = np.asarray(points_m)
+    if points.ndim != 2 or points.shape[1] not in (3, 4):
+        raise ValueError(
+            f"{where}expected (N, 3) or (N, 4) points in metres, got shape {points.shape}"
+        )
+    points = points.astype(np.float64)
+    if points.shape[1] == 3:
+        points = np.concatenate([points, np.zeros((len(points), 1))], axis=1)  # (N, 4)
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{where}{int(bad.sum())} of {len(points)} points have NaN/inf values")
+    cropped = crop_range(points, max_range_m)
+    if len(cropped) == 0:
+        raise ValueError(f"{where}no point within {max_range_m} m (of {len(points)} points)")
+    sampled = downsample_to_size(cropped, rng, n_points)
+    sampled[:, 3] = normalize_intensity(sampled[:, 3], intensity_full_scale)
+    sampled[:, :3] /= scale_m
+    return sampled.astype(np.float32)

@@ -1,0 +1,247 @@
+"""Local spherical window attention (HeLiOS, NETWORK.md 3 and 11.2).
+
+Multi-head attention with head dim 16: the first floor(h/2) heads attend inside cubic windows, the others
+inside local spherical windows (theta, beta, r). Contextual relative position encoding with query, key and
+value tables. Windows are anchored at a fixed origin, so a scan's output does not depend on the other scans
+of its batch (the authors' batch-minimum origin, bug 3, does).
+
+Execution: tokens sorted by window key, windows bucketed by power-of-two capacity, one padded batched
+product per bucket with a key-padding mask. Singleton windows (most of them at 8192 points) take a direct
+path. With the value tables the probabilities are needed explicitly (value RPE is a scatter of p_ij into
+bins); without them `scaled_dot_product_attention` runs with the score bias as a float mask.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from helios_lpr.model.sparse import SparseTensor
+from helios_lpr.model.windows import (
+    Bucketing,
+    CubicWindows,
+    SphericalWindows,
+    WindowBucket,
+    WindowPlan,
+    Windows,
+    cached_plan,
+    expanded_angles,
+)
+
+AttentionMode = Literal["local_expand", "local", "full_radius"]
+MODES = ("local_expand", "local", "full_radius")
+
+
+class RelativePositionTables(nn.Module):
+    """Contextual RPE tables Tq, Tk (and Tv) of shape (L, 3, heads, head_dim), trunc-normal std 0.02."""
+
+    def __init__(self, rows: int, heads: int, head_dim: int, value: bool) -> None:
+        super().__init__()
+        self.rows = rows
+        self.query = nn.Parameter(torch.empty(rows, 3, heads, head_dim))
+        self.key = nn.Parameter(torch.empty(rows, 3, heads, head_dim))
+        self.value = nn.Parameter(torch.empty(rows, 3, heads, head_dim)) if value else None
+        for table in self.parameters():
+            nn.init.trunc_normal_(table, std=0.02)
+
+    @staticmethod
+    def flat(table: Tensor) -> Tensor:
+        """(L, 3, h, d) -> (3 L, h, d), row a * L + l, matching the plan's flat RPE rows."""
+        return table.transpose(0, 1).reshape(-1, table.shape[2], table.shape[3])
+
+
+class LocalSphericalAttention(nn.Module):
+    """Half cubic, half local spherical window attention over the voxels of one level.
+
+    channels: C (a multiple of head_dim). level: number of strided convs before this module (0 at stride 2),
+    which sets the angle expansion. Windows are in metres on a grid of ``voxel_m`` voxels (1 m for HeLiOS).
+    mode: "local_expand" (paper: angles x expansion^level, r fixed), "local" (no expansion), "full_radius"
+    (SphereFormer-like wedges: the r window covers the whole range, angles not expanded).
+    relative_position: contextual RPE (query, key, value tables); value_position=False drops the value table
+    and lets `scaled_dot_product_attention` run. cubic_scale_with_stride: cubic window x stride / 2, i.e. it
+    keeps the voxel count it has at stride 2 (ablation of NETWORK.md bug 5; off reproduces the paper).
+    bucketing: "pow2" (default) or "global" (every window padded to the largest; for comparisons).
+    forward(x) -> (N, C) new features (the caller decides whether they replace or add to x.feats).
+    """
+
+    def __init__(
+        self,
+        channels: int,
+        level: int,
+        head_dim: int = 16,
+        spherical_window_deg: tuple[float, float] = (1.8, 1.8),
+        spherical_window_r_m: float = 10.0,
+        cubic_window_m: float = 4.0,
+        expansion: float = 1.5,
+        mode: AttentionMode = "local_expand",
+        relative_position: bool = True,
+        value_position: bool = True,
+        cubic_scale_with_stride: bool = False,
+        voxel_m: float = 1.0,
+        bucketing: Bucketing = "pow2",
+    ) -> None:
+        super().__init__()
+        if channels <= 0 or channels % head_dim:
+            raise ValueError(
+                f"LocalSphericalAttention: channels ({channels}) must be a positive multiple of "
+                f"head_dim ({head_dim})"
+            )
+        if mode not in MODES:
+            raise ValueError(f"LocalSphericalAttention: mode {mode!r} not in {MODES} ('none' = no module)")
+        if level < 0:
+            raise ValueError(f"LocalSphericalAttention: level must be >= 0, got {level}")
+        self.channels, self.level, self.head_dim = channels, level, head_dim
+        heads = channels // head_dim
+        self.cubic_heads = heads // 2  # odd counts give the extra head to the spherical branch
+        self.spherical_heads = heads - self.cubic_heads
+        self.scale = head_dim**-0.5
+        self.mode = mode
+        self.bucketing: Bucketing = bucketing
+        self.cubic_window_units = cubic_window_m / voxel_m
+        self.cubic_scale_with_stride = cubic_scale_with_stride
+        angles = tuple(spherical_window_deg)
+        if mode == "local_expand":
+            angles = expanded_angles(angles, level, expansion)
+        r_units = math.inf if mode == "full_radius" else spherical_window_r_m / voxel_m
+        self.spherical_windows = SphericalWindows(float(angles[0]), float(angles[1]), float(r_units))
+
+        self.qkv = nn.Linear(channels, 3 * channels)
+        self.proj = nn.Linear(channels, channels)
+        self.relative_position = relative_position
+        self.cubic_rpe = self.spherical_rpe = None
+        if relative_position:
+            if self.cubic_heads:
+                self.cubic_rpe = RelativePositionTables(
+                    CubicWindows(1.0).table_rows, self.cubic_heads, head_dim, value_position
+                )
+            self.spherical_rpe = RelativePositionTables(
+                self.spherical_windows.table_rows, self.spherical_heads, head_dim, value_position
+            )
+
+    def cubic_windows(self, stride: int) -> CubicWindows:
+        size = self.cubic_window_units * (stride / 2 if self.cubic_scale_with_stride else 1.0)
+        return CubicWindows(float(size))
+
+    def extra_repr(self) -> str:
+        w = self.spherical_windows
+        return (
+            f"channels={self.channels}, level={self.level}, heads={self.cubic_heads}+{self.spherical_heads}, "
+            f"mode={self.mode}, spherical=({w.theta_deg:.4g} deg, {w.beta_deg:.4g} deg, {w.r:.4g}), "
+            f"cubic={self.cubic_window_units:g}{' x stride/2' if self.cubic_scale_with_stride else ''}"
+        )
+
+    def plans(self, x: SparseTensor) -> tuple[WindowPlan | None, WindowPlan]:
+        """(cubic, spherical) window plans of x's voxels, cached in x.cache."""
+        rpe = self.relative_position
+        cubic = None
+        if self.cubic_heads:
+            cubic = cached_plan(x.cache, x.coords, self.cubic_windows(x.stride), self.bucketing, rpe)
+        spherical = cached_plan(x.cache, x.coords, self.spherical_windows, self.bucketing, rpe)
+        return cubic, spherical
+
+    def forward(self, x: SparseTensor) -> Tensor:
+        n, c = x.feats.shape
+        if c != self.channels:
+            raise ValueError(f"LocalSphericalAttention: expected {self.channels} channels, got {c}")
+        if x.coords.shape != (n, 4):
+            raise ValueError(f"LocalSphericalAttention: coords {tuple(x.coords.shape)} != ({n}, 4)")
+        qkv = self.qkv(x.feats)  # (N, 3C) under the ambient autocast
+        if n == 0:
+            return self.proj(qkv[:, :c].float())
+        cubic_plan, spherical_plan = self.plans(x)
+        h, d = self.cubic_heads, self.head_dim
+        # fp32 island: scores, softmax, RPE gathers and the output projection.
+        with torch.autocast(device_type=x.feats.device.type, enabled=False):
+            qkv = qkv.float().reshape(n, 3, -1, d)  # (N, 3, heads, d)
+            q, k, v = qkv[:, 0] * self.scale, qkv[:, 1], qkv[:, 2]
+            outputs = []
+            if cubic_plan is not None:
+                outputs.append(window_attention(q[:, :h], k[:, :h], v[:, :h], cubic_plan, self.cubic_rpe))
+            outputs.append(window_attention(q[:, h:], k[:, h:], v[:, h:], spherical_plan, self.spherical_rpe))
+            out = torch.cat(outputs, dim=1).reshape(n, c)  # (N, C) = [cubic heads | spherical heads]
+            return F.linear(out, self.proj.weight.float(), self.proj.bias.float())
+
+
+def window_attention(
+    q: Tensor, k: Tensor, v: Tensor, plan: WindowPlan, tables: RelativePositionTables | None
+) -> Tensor:
+    """(N, h, d) pre-scaled queries, keys, values -> (N, h, d) outputs of attention inside each window."""
+    flat = None
+    if tables is not None:
+        flat = (
+            tables.flat(tables.query),
+            tables.flat(tables.key),
+            None if tables.value is None else tables.flat(tables.value),
+        )
+    parts = []
+    for bucket in plan.buckets:
+        if bucket.tokens.shape[1] == 1:
+            out = _singleton_windows(q, k, v, bucket, flat)  # (W, h, d)
+        else:
+            out = _bucket_attention(q, k, v, bucket, flat)  # (W, S, h, d)
+            out = out[bucket.valid]  # (n_valid, h, d), row-major: window, slot
+        parts.append(out)
+    return torch.cat(parts)[plan.scatter]  # back to token order
+
+
+def _singleton_windows(
+    q: Tensor, k: Tensor, v: Tensor, bucket: WindowBucket, flat: tuple[Tensor, ...] | None
+) -> Tensor:
+    """A window of one token: softmax over one score is 1, o_i = v_i + sum_a Tv[r_a(i, i), a].
+
+    The score is still formed (cheaply) so the query, key and table gradients are exact zeros, as in the
+    general path, rather than missing.
+    """
+    tokens = bucket.tokens[:, 0]
+    qi, ki, vi = q[tokens], k[tokens], v[tokens]  # (W, h, d)
+    score = (qi * ki).sum(-1)  # (W, h)
+    out = vi
+    if flat is not None:
+        rows = bucket.rpe[:, 0, 0]  # (W, 3) rows of the zero offset
+        score = score + (qi * flat[0][rows].sum(1)).sum(-1) + (ki * flat[1][rows].sum(1)).sum(-1)
+        if flat[2] is not None:
+            out = out + flat[2][rows].sum(1)  # (W, h, d)
+    p = torch.softmax(score.unsqueeze(-1), dim=-1)  # (W, h, 1), exactly 1
+    return p * out
+
+
+def _bucket_attention(
+    q: Tensor, k: Tensor, v: Tensor, bucket: WindowBucket, flat: tuple[Tensor, ...] | None
+) -> Tensor:
+    """Padded attention over a bucket of windows with capacity S -> (W, S, h, d)."""
+    w, s = bucket.tokens.shape
+    qb = q[bucket.tokens].transpose(1, 2)  # (W, h, S, d)
+    kb = k[bucket.tokens].transpose(1, 2)
+    vb = v[bucket.tokens].transpose(1, 2)
+    h = qb.shape[1]
+    key_mask = bucket.valid[:, None, None, :]  # (W, 1, 1, S); every window has a real key
+    if flat is None:
+        out = F.scaled_dot_product_attention(qb, kb, vb, attn_mask=key_mask, scale=1.0)
+        return out.transpose(1, 2)
+
+    rows = bucket.rpe.reshape(w, 1, s, s * 3).expand(w, h, s, s * 3)  # (W, h, i, j*3)
+    rows_t = bucket.rpe.transpose(1, 2).reshape(w, 1, s, s * 3).expand(w, h, s, s * 3)  # (W, h, j, i*3)
+    # q_i . Tq[r(i, j)] and k_j . Tk[r(i, j)]: project onto all table rows once, then gather.
+    q_table = torch.einsum("whsd,lhd->whsl", qb, flat[0])  # (W, h, S, 3L)
+    k_table = torch.einsum("whsd,lhd->whsl", kb, flat[1])
+    bias_q = q_table.gather(-1, rows).reshape(w, h, s, s, 3).sum(-1)  # (W, h, i, j)
+    bias_k = k_table.gather(-1, rows_t).reshape(w, h, s, s, 3).sum(-1).transpose(-1, -2)  # (W, h, i, j)
+    bias = bias_q + bias_k
+    if flat[2] is None:
+        mask = bias.masked_fill(~key_mask, -math.inf)
+        out = F.scaled_dot_product_attention(qb, kb, vb, attn_mask=mask, scale=1.0)
+        return out.transpose(1, 2)
+
+    scores = (qb @ kb.transpose(-1, -2) + bias).masked_fill(~key_mask, -math.inf)  # (W, h, S, S)
+    p = torch.softmax(scores, dim=-1)
+    out = p @ vb  # (W, h, S, d)
+    # value RPE: sum_j p_ij Tv[r(i, j)] = sum_l (sum_{j: r(i,j)=l} p_ij) Tv[l]; bin p, then one product.
+    binned = torch.zeros(w, h, s, flat[2].shape[0], dtype=p.dtype, device=p.device)
+    src = p.unsqueeze(-1).expand(w, h, s, s, 3).reshape(w, h, s, s * 3)
+    binned = binned.scatter_add(-1, rows, src)  # (W, h, S, 3L)
+    out = out + torch.einsum("whsl,lhd->whsd", binned, flat[2])
+    return out.transpose(1, 2)  # (W, S, h, d)

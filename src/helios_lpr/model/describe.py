@@ -1,0 +1,83 @@
+"""Descriptors for clouds in metres: benchmark preprocessing, then the model in eval mode without grad."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+BENCHMARK_POINTS = 8192
+BENCHMARK_RANGE_M = 100.0
+BENCHMARK_SCALE_M = 100.0  # benchmark units = metres / 100
+
+
+def to_model_input(
+    scan_m: np.ndarray, rng: np.random.Generator, preprocess: bool = True, source: str | None = None
+) -> np.ndarray:
+    """(N, 3|4) metres -> (M, 3) float32 benchmark units.
+
+    With ``preprocess`` the benchmark steps run (crop 100 m, 8192 points, / 100), except for scans that
+    already are 8192 points within 100 m (benchmark files): downsampling them again would change them.
+    """
+    points = np.asarray(scan_m)
+    if points.ndim != 2 or points.shape[1] not in (3, 4):
+        where = f"{source}: " if source else ""
+        raise ValueError(f"{where}expected (N, 3) or (N, 4) points in metres, got shape {points.shape}")
+    xyz = points[:, :3].astype(np.float64)
+    if not preprocess:
+        return (xyz / BENCHMARK_SCALE_M).astype(np.float32)
+    in_range = np.einsum("ij,ij->i", xyz, xyz) <= BENCHMARK_RANGE_M**2
+    if len(xyz) == BENCHMARK_POINTS and bool(in_range.all()) and np.isfinite(xyz).all():
+        return (xyz / BENCHMARK_SCALE_M).astype(np.float32)
+    from helios_lpr.io.preprocess import to_benchmark
+
+    bench = to_benchmark(
+        points, rng, max_range_m=BENCHMARK_RANGE_M, n_points=BENCHMARK_POINTS,
+        scale_m=BENCHMARK_SCALE_M, intensity_full_scale=1.0, source=source,
+    )  # (8192, 4) in /100 units
+    return np.ascontiguousarray(bench[:, :3], dtype=np.float32)
+
+
+def describe(
+    model: nn.Module,
+    scans_m: Sequence[np.ndarray],
+    batch_size: int = 16,
+    device: torch.device | str | None = None,
+    preprocess: bool = True,
+    rng: np.random.Generator | None = None,
+    progress: bool = False,
+    sources: Sequence[str] | None = None,
+) -> np.ndarray:
+    """(B,) clouds (N_i, 3|4) in metres, sensor frame -> (B, D) float32 descriptors.
+
+    The model runs in eval mode under ``torch.inference_mode`` (its training flag is restored after);
+    ``rng`` draws the padding points of short clouds (default: seed 0, so reruns are identical).
+    ``sources`` (file names) only improve error messages. A scan's descriptor does not depend on the other
+    scans of its batch.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    rng = np.random.default_rng(0) if rng is None else rng
+    if device is None:
+        device = next(model.parameters()).device
+    device = torch.device(device)
+    names = list(sources) if sources is not None else [None] * len(scans_m)
+    inputs = [to_model_input(s, rng, preprocess, n) for s, n in zip(scans_m, names, strict=True)]
+    dim = int(getattr(model, "descriptor_dim", 0))
+    chunks: list[np.ndarray] = []
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.inference_mode():
+            starts = range(0, len(inputs), batch_size)
+            for start in tqdm(starts, desc="describe", unit="batch", disable=not progress):
+                batch = [torch.from_numpy(p).to(device) for p in inputs[start : start + batch_size]]
+                chunks.append(model(batch).float().cpu().numpy())
+    finally:
+        model.train(was_training)
+    if not chunks:
+        return np.zeros((0, dim), dtype=np.float32)
+    return np.concatenate(chunks).astype(np.float32, copy=False)

@@ -1,0 +1,86 @@
+"""HeLiOS: quantise -> sparse FPN with local spherical attention -> SALAD (+ GeM token) -> descriptor."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from helios_lpr.model.backbone import MinkFPN
+from helios_lpr.model.quantize import QUANTIZATION_STEP, quantize
+
+
+class HeliosNet(nn.Module):
+    """Place-recognition network on benchmark-unit clouds.
+
+    ``forward(points)``: (B,) list of (N_i, 3|4) float32 tensors in /100 units -> (B, descriptor_dim).
+    ``aggregator`` maps (N, C) stride-4 features, (N,) scan index and B to (B, descriptor_dim).
+    """
+
+    def __init__(
+        self,
+        backbone: MinkFPN,
+        aggregator: nn.Module,
+        descriptor_dim: int,
+        quantization_step: float = QUANTIZATION_STEP,
+    ) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.aggregator = aggregator
+        self.descriptor_dim = int(descriptor_dim)
+        self.quantization_step = float(quantization_step)
+
+    def forward(self, points: list[torch.Tensor]) -> torch.Tensor:
+        device = next(self.parameters()).device
+        voxels = quantize(points, self.quantization_step, device=device)
+        features = self.backbone(voxels)  # (N4, 256) at stride 4
+        descriptors = self.aggregator(features.feats, features.batch_index, features.batch_size)
+        if descriptors.shape != (len(points), self.descriptor_dim):
+            raise RuntimeError(
+                f"aggregator returned shape {tuple(descriptors.shape)}, expected "
+                f"({len(points)}, {self.descriptor_dim})"
+            )
+        return descriptors
+
+
+def build_salad(
+    channels: int, num_clusters: int, cluster_dim: int, token_dim: int, **kwargs: Any
+) -> nn.Module:
+    """SALAD with a GeM + MLP global token when ``token_dim`` > 0 (e = 0: no token, no GeM built)."""
+    from helios_lpr.model.aggregation import SALAD
+
+    return SALAD(
+        in_channels=channels, clusters=num_clusters, cluster_dim=cluster_dim, token_dim=token_dim, **kwargs
+    )
+
+
+def build_helios(
+    num_clusters: int = 64,
+    cluster_dim: int = 128,
+    token_dim: int = 256,
+    block: str = "sphereformer",
+    attention: str = "local+expansion",
+    planes: tuple[int, ...] = (64, 128, 64, 32),
+    layers: tuple[int, ...] = (1, 1, 1, 1),
+    feature_size: int = 256,
+    conv0_kernel_size: int = 5,
+    quantization_step: float = QUANTIZATION_STEP,
+    attention_kwargs: dict[str, Any] | None = None,
+    aggregation_kwargs: dict[str, Any] | None = None,
+) -> HeliosNet:
+    """HeLiOS with SALAD (m = num_clusters, l = cluster_dim, e = token_dim) -> m l + e dimensions."""
+    backbone = MinkFPN(
+        in_channels=1,
+        out_channels=feature_size,
+        planes=tuple(planes),
+        layers=tuple(layers),
+        conv0_kernel_size=conv0_kernel_size,
+        block=block,
+        attention=attention,
+        attention_kwargs=attention_kwargs,
+    )
+    aggregator = build_salad(
+        feature_size, num_clusters, cluster_dim, token_dim, **(aggregation_kwargs or {})
+    )
+    return HeliosNet(backbone, aggregator, aggregator.output_dim, quantization_step)

@@ -1,0 +1,66 @@
+"""Model registry: one explicit dict from name to constructor (timm-style, no import-time discovery).
+
+Constructors are referenced lazily (module path + function name) so that listing models imports nothing
+heavy. Add a model by adding one line to ``MODELS``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from functools import partial
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # pragma: no cover
+    from torch import nn
+
+
+def _lazy(module: str, function: str, **defaults: Any) -> Callable[..., nn.Module]:
+    """Constructor that imports ``module.function`` on first call and applies ``defaults``."""
+
+    def construct(**overrides: Any) -> nn.Module:
+        builder = getattr(importlib.import_module(module), function)
+        return builder(**{**defaults, **overrides})
+
+    arguments = ", ".join(f"{k}={v!r}" for k, v in defaults.items())
+    construct.__qualname__ = construct.__name__ = f"{function}({arguments})"
+    return construct
+
+
+_helios = partial(_lazy, "helios_lpr.model.helios_net", "build_helios")
+
+MODELS: dict[str, Callable[..., nn.Module]] = {  # name -> constructor(**overrides)
+    # HeLiOS (m, l, e) = (64, 128, 256) -> 8448-d; HeLiOS-S (8, 32, 0) -> 256-d (NETWORK.md 4).
+    "helios": _helios(num_clusters=64, cluster_dim=128, token_dim=256),
+    "helios-s": _helios(num_clusters=8, cluster_dim=32, token_dim=0),
+    # Baselines of Table I (issue 8, PROTOCOL.md 5), helios_lpr/model/baselines/.
+    "minkloc3dv2": _lazy("helios_lpr.model.baselines.minkloc3dv2", "build_minkloc3dv2"),
+    "pointnetvlad": _lazy("helios_lpr.model.baselines.pointnetvlad", "PointNetVLAD"),
+}
+
+# Short names of the paper's (m, l, e) triple, accepted as overrides of the HeLiOS presets.
+_HELIOS_ALIASES = {"m": "num_clusters", "l": "cluster_dim", "e": "token_dim"}
+
+
+def list_models() -> list[str]:
+    """Registered model names, sorted."""
+    return sorted(MODELS)
+
+
+def build_model(name: str, **overrides: Any) -> nn.Module:
+    """A fresh model by registry name; ``overrides`` are keyword arguments of its constructor.
+
+    Example: ``build_model("helios", m=32, l=64, e=0)`` is the (32, 64, 0) ablation (2048-d).
+    """
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; available: {', '.join(list_models())}")
+    if name.startswith("helios"):
+        for short, full in _HELIOS_ALIASES.items():
+            if short in overrides:
+                if full in overrides:
+                    raise ValueError(f"give either {short!r} or {full!r}, not both")
+                overrides[full] = overrides.pop(short)
+    try:
+        return MODELS[name](**overrides)
+    except TypeError as exc:  # unknown keyword: name the model in the message
+        raise ValueError(f"cannot build {name!r} with overrides {sorted(overrides)}: {exc}") from exc

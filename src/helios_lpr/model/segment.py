@@ -1,0 +1,70 @@
+"""Per-scan reductions over the rows of a flat (N, ...) tensor, grouped by batch index.
+
+All reductions go through `pad_by_batch` (a gather into [B, N_max, ...] plus a mask) instead of atomics-based
+`index_add`, so reruns are bit-identical on every device.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def segment_counts(batch: Tensor, batch_size: int) -> Tensor:
+    """(N,) batch index -> (B,) rows per scan."""
+    if batch.numel() and (int(batch.min()) < 0 or int(batch.max()) >= batch_size):
+        raise ValueError(
+            f"helios_lpr.model.segment: batch indices must lie in [0, {batch_size}), got "
+            f"[{int(batch.min())}, {int(batch.max())}]"
+        )
+    return torch.bincount(batch, minlength=batch_size)
+
+
+def require_nonempty(counts: Tensor, what: str) -> None:
+    """Raise when a scan has no rows (a descriptor of nothing is undefined)."""
+    empty = torch.nonzero(counts == 0).squeeze(1)
+    if empty.numel():
+        raise ValueError(f"{what}: scan(s) {empty.tolist()} of the batch have no voxels")
+
+
+def pad_by_batch(
+    values: Tensor, batch: Tensor, batch_size: int, fill: float = 0.0
+) -> tuple[Tensor, Tensor]:
+    """(N, ...) rows -> ((B, N_max, ...) padded with ``fill``, (B, N_max) bool mask of real rows).
+
+    Rows keep their relative order inside each scan; the batch index need not be sorted.
+    """
+    counts = segment_counts(batch, batch_size)
+    n_max = int(counts.max()) if batch_size else 0
+    order = torch.argsort(batch, stable=True)
+    start = torch.cumsum(counts, 0) - counts
+    sorted_batch = batch[order]
+    slot = torch.arange(batch.shape[0], device=batch.device) - start[sorted_batch]
+    flat_index = sorted_batch * n_max + slot  # (N,) row in the flattened padded tensor
+    padded = values.new_full((batch_size * n_max, *values.shape[1:]), fill)
+    padded = padded.index_put((flat_index,), values[order])  # unique indices: no accumulation
+    mask = torch.zeros(batch_size * n_max, dtype=torch.bool, device=values.device)
+    mask[flat_index] = True
+    return padded.reshape(batch_size, n_max, *values.shape[1:]), mask.reshape(batch_size, n_max)
+
+
+def segment_sum(values: Tensor, batch: Tensor, batch_size: int) -> Tensor:
+    """(N, C) -> (B, C) per-scan sums (0 for a scan without rows)."""
+    padded, _ = pad_by_batch(values, batch, batch_size, 0.0)
+    return padded.sum(1)
+
+
+def segment_mean(values: Tensor, batch: Tensor, batch_size: int) -> Tensor:
+    """(N, C) -> (B, C) per-scan means; raises on a scan without rows."""
+    counts = segment_counts(batch, batch_size)
+    require_nonempty(counts, "helios_lpr.model.segment.segment_mean")
+    shape = (batch_size,) + (1,) * (values.dim() - 1)
+    return segment_sum(values, batch, batch_size) / counts.reshape(shape).to(values.dtype)
+
+
+def segment_max(values: Tensor, batch: Tensor, batch_size: int) -> Tensor:
+    """(N, C) -> (B, C) per-scan maxima; raises on a scan without rows."""
+    padded, mask = pad_by_batch(values, batch, batch_size, 0.0)
+    require_nonempty(mask.sum(1), "helios_lpr.model.segment.segment_max")
+    mask = mask.reshape(*mask.shape, *(1,) * (values.dim() - 1))
+    return padded.masked_fill(~mask, -torch.inf).amax(1)

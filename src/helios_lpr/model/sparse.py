@@ -1,0 +1,464 @@
+"""Sparse voxel tensors and sparse convolutions in pure PyTorch (NETWORK.md 11.1).
+
+Coordinates are linearised into int64 keys with fixed bit fields (batch | x | y | z), so a neighbour
+query is one addition and one ``searchsorted`` over the sorted keys. Every convolution is described by a
+neighbour table ``nbr`` of shape (N_out, K): ``nbr[i, k]`` is the input row feeding output row i through
+kernel offset k, or N_in (a zero row) when that neighbour is empty. Tables are cached per (kind, kernel,
+stride) in ``SparseTensor.cache``, which all tensors sharing the same coordinates share.
+
+Algorithms that evaluate a table (``SparseConv.algorithm``):
+- ``"gemm"``: gather the dense (N_out, K * C_in) neighbour matrix (zeros for empty neighbours) and do one
+  GEMM; fastest when that matrix is small (the stem on 1 channel, coarse levels);
+- ``"grouped"``: only the existing pairs, sorted by offset: one gather, one mm per offset on contiguous
+  slices, one ``index_add_``; fastest on the fine levels where 60-80 % of the neighbours are empty;
+- ``"auto"`` (default): "gemm" or "grouped" by size;
+- ``"naive"``: the reference, one gather + mm + ``index_add`` per kernel offset in plain autograd.
+"gemm" and "grouped" are custom autograd functions that recompute the gather in backward instead of
+storing it. ``benchmarks/inference.py`` measures them against "naive" in the same run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+
+# Key layout: 15 bits batch | 16 bits x | 16 bits y | 16 bits z (each axis offset by 2^15).
+_AXIS_BITS = 16
+_AXIS_OFFSET = 1 << (_AXIS_BITS - 1)
+_MAX_BATCH = 1 << 15
+# Coordinates must stay this far inside the key field so neighbour offsets (|delta| <= 2 x 16 x 2) never
+# carry into the next field.
+_COORD_LIMIT = _AXIS_OFFSET - 1024
+
+ALGORITHMS = ("auto", "gemm", "grouped", "naive")
+# "auto" uses one big GEMM where the gathered matrix is small (the k5 stem on 1 input channel, coarse levels)
+# and the grouped pairs elsewhere; thresholds from benchmarks/inference.py on a 2-core CPU.
+_AUTO_GEMM_MAX_CHANNELS = 1
+_AUTO_GEMM_MAX_ROWS = 512
+
+
+@dataclass
+class SparseTensor:
+    """Voxels of a batch of scans at one tensor stride.
+
+    coords: (N, 4) int64 rows [batch, x, y, z]; x, y, z are integer voxel coordinates on the base grid
+        (1 unit = 1 base voxel = 1 m for HeLiOS), multiples of ``stride``; the sensor sits at the origin.
+    feats: (N, C) features aligned with ``coords`` rows.
+    stride: tensor stride in base voxels.
+    batch_size: number of scans B (some may have no voxel at a coarse stride).
+    cache: per-level memo (kernel maps, window keys) shared by the modules working at this stride.
+    """
+
+    coords: torch.Tensor
+    feats: torch.Tensor
+    stride: int
+    batch_size: int
+    cache: dict[str, Any] = field(default_factory=dict)
+
+    def replace_feats(self, feats: torch.Tensor) -> SparseTensor:
+        """Same voxels (and cache) with new features."""
+        return SparseTensor(self.coords, feats, self.stride, self.batch_size, self.cache)
+
+    @property
+    def batch_index(self) -> torch.Tensor:
+        return self.coords[:, 0]
+
+
+# ------------------------------------------------------------------------------------------------------
+# Keys and kernel maps
+
+
+def coords_to_keys(coords: torch.Tensor) -> torch.Tensor:
+    """(N, 4) int64 [batch, x, y, z] -> (N,) int64 keys that sort by batch, then x, y, z."""
+    if coords.numel() and (
+        int(coords[:, 1:].abs().max()) >= _COORD_LIMIT
+        or int(coords[:, 0].min()) < 0
+        or int(coords[:, 0].max()) >= _MAX_BATCH
+    ):
+        raise ValueError(
+            f"sparse coordinates out of range: |x|, |y|, |z| must be < {_COORD_LIMIT} voxels and the batch "
+            f"index in [0, {_MAX_BATCH}); got max |xyz| {int(coords[:, 1:].abs().max())}, batch "
+            f"[{int(coords[:, 0].min())}, {int(coords[:, 0].max())}] (are the points in /100 units?)"
+        )
+    shifted = coords[:, 1:] + _AXIS_OFFSET  # (N, 3), non-negative
+    return (
+        (coords[:, 0] << (3 * _AXIS_BITS))
+        | (shifted[:, 0] << (2 * _AXIS_BITS))
+        | (shifted[:, 1] << _AXIS_BITS)
+        | shifted[:, 2]
+    )
+
+
+def keys_to_coords(keys: torch.Tensor) -> torch.Tensor:
+    """Inverse of ``coords_to_keys``: (N,) int64 -> (N, 4) int64."""
+    mask = (1 << _AXIS_BITS) - 1
+    batch = keys >> (3 * _AXIS_BITS)
+    x = ((keys >> (2 * _AXIS_BITS)) & mask) - _AXIS_OFFSET
+    y = ((keys >> _AXIS_BITS) & mask) - _AXIS_OFFSET
+    z = (keys & mask) - _AXIS_OFFSET
+    return torch.stack([batch, x, y, z], dim=1)
+
+
+def _offset_keys(offsets: torch.Tensor) -> torch.Tensor:
+    """(K, 3) int64 xyz offsets -> (K,) key increments (valid while no field over/underflows)."""
+    return (offsets[:, 0] << (2 * _AXIS_BITS)) + (offsets[:, 1] << _AXIS_BITS) + offsets[:, 2]
+
+
+def _sorted_keys(x: SparseTensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sorted keys of x's voxels and the permutation into row order (cached)."""
+    if "keys" not in x.cache:
+        keys = coords_to_keys(x.coords)
+        order = torch.argsort(keys, stable=True)
+        x.cache["keys"] = (keys[order], order)
+    return x.cache["keys"]
+
+
+def _lookup(x: SparseTensor, query_keys: torch.Tensor) -> torch.Tensor:
+    """Row of x holding each query key, or N (the zero-row sentinel) when absent; any shape."""
+    sorted_keys, order = _sorted_keys(x)
+    n = sorted_keys.numel()
+    if n == 0:
+        return torch.full_like(query_keys, 0)
+    pos = torch.searchsorted(sorted_keys, query_keys).clamp_(max=n - 1)
+    found = sorted_keys[pos] == query_keys
+    return torch.where(found, order[pos], torch.full_like(pos, n))
+
+
+def cube_offsets(kernel_size: int) -> torch.Tensor:
+    """(k^3, 3) int64 offsets in {-(k-1)/2 .. (k-1)/2}^3, x-major (index ((dx+r) k + (dy+r)) k + dz+r)."""
+    if kernel_size % 2 != 1:
+        raise ValueError(f"submanifold kernels must be odd, got {kernel_size}")
+    r = kernel_size // 2
+    axis = torch.arange(-r, r + 1, dtype=torch.int64)
+    grid = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), dim=-1)  # (k, k, k, 3)
+    return grid.reshape(-1, 3)
+
+
+def submanifold_map(x: SparseTensor, kernel_size: int) -> torch.Tensor:
+    """(N, k^3) neighbour table of a stride-preserving conv: input row at coord_i + delta x stride."""
+    name = f"subm{kernel_size}"
+    if name not in x.cache:
+        offsets = cube_offsets(kernel_size).to(x.coords.device) * x.stride  # (K, 3)
+        keys = coords_to_keys(x.coords)  # (N,)
+        queries = keys[:, None] + _offset_keys(offsets)[None, :]  # (N, K)
+        x.cache[name] = _lookup(x, queries)
+    return x.cache[name]
+
+
+@dataclass
+class DownMap:
+    """How the voxels at stride s feed their parents at stride 2s (k2 s2 conv)."""
+
+    parent_coords: torch.Tensor  # (Np, 4) int64, sorted by key
+    nbr: torch.Tensor  # (Np, 8) child row per offset, N_child where absent
+    child_parent: torch.Tensor  # (N,) parent row of every child
+    child_offset: torch.Tensor  # (N,) offset index 4 dx + 2 dy + dz in 0..7
+
+
+def down_map(x: SparseTensor) -> DownMap:
+    """Parents floor(c / 2s) x 2s of x's voxels (floor, not truncation, for negative c), cached on x."""
+    if "down" not in x.cache:
+        s = x.stride
+        parent_xyz = torch.div(x.coords[:, 1:], 2 * s, rounding_mode="floor") * (2 * s)  # (N, 3)
+        parent = torch.cat([x.coords[:, :1], parent_xyz], dim=1)  # (N, 4)
+        parent_keys, child_parent = torch.unique(coords_to_keys(parent), sorted=True, return_inverse=True)
+        bits = torch.div(x.coords[:, 1:] - parent_xyz, s, rounding_mode="floor")  # (N, 3) in {0, 1}
+        child_offset = bits[:, 0] * 4 + bits[:, 1] * 2 + bits[:, 2]
+        n = x.coords.shape[0]
+        nbr = torch.full((parent_keys.numel(), 8), n, dtype=torch.int64, device=x.coords.device)
+        nbr[child_parent, child_offset] = torch.arange(n, device=x.coords.device)
+        x.cache["down"] = DownMap(keys_to_coords(parent_keys), nbr, child_parent, child_offset)
+    return x.cache["down"]
+
+
+def up_map(coarse: SparseTensor, fine: SparseTensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(parent row in coarse, offset index) of every fine voxel, for the transposed conv."""
+    if coarse.stride != 2 * fine.stride:
+        raise ValueError(f"transposed conv needs stride {2 * fine.stride}, got {coarse.stride}")
+    dmap = down_map(fine)
+    if dmap.parent_coords.shape != coarse.coords.shape or not torch.equal(
+        dmap.parent_coords, coarse.coords
+    ):
+        # The coarse tensor was not made from `fine` by a down conv: look the parents up by key.
+        parent_rows = _lookup(coarse, coords_to_keys(dmap.parent_coords))
+        if bool((parent_rows == coarse.coords.shape[0]).any()):
+            raise ValueError("transposed conv: some fine voxels have no parent in the coarse tensor")
+        return parent_rows[dmap.child_parent], dmap.child_offset
+    return dmap.child_parent, dmap.child_offset
+
+
+# ------------------------------------------------------------------------------------------------------
+# Evaluating a neighbour table
+
+_GEMM_CHUNK_ELEMENTS = 1 << 23  # rows are processed in chunks of at most ~32 MB of gathered fp32
+
+
+def _row_chunks(n_rows: int, row_elements: int) -> list[slice]:
+    step = max(1, _GEMM_CHUNK_ELEMENTS // max(1, row_elements))
+    return [slice(i, min(i + step, n_rows)) for i in range(0, n_rows, step)] or [slice(0, 0)]
+
+
+class _GatherGemm(torch.autograd.Function):
+    """out = gather(feats, nbr) (N_out, K C_in) @ W (K C_in, C_out); the gather is recomputed in backward."""
+
+    @staticmethod
+    def forward(ctx, feats: torch.Tensor, weight: torch.Tensor, nbr: torch.Tensor) -> torch.Tensor:
+        n_out, k = nbr.shape
+        c_in, c_out = weight.shape[1], weight.shape[2]
+        padded = torch.cat([feats, feats.new_zeros(1, c_in)])  # (N_in + 1, C_in)
+        w2d = weight.reshape(k * c_in, c_out)
+        out = feats.new_empty(n_out, c_out)
+        for rows in _row_chunks(n_out, k * c_in):
+            cols = padded[nbr[rows].reshape(-1)].view(-1, k * c_in)  # (n, K C_in)
+            torch.mm(cols, w2d, out=out[rows])
+        ctx.save_for_backward(feats, weight, nbr)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        feats, weight, nbr = ctx.saved_tensors
+        n_out, k = nbr.shape
+        c_in, c_out = weight.shape[1], weight.shape[2]
+        w2d = weight.reshape(k * c_in, c_out)
+        grad_out = grad_out.contiguous()
+        grad_feats = grad_weight = grad_padded = None
+        padded = torch.cat([feats, feats.new_zeros(1, c_in)])  # (N_in + 1, C_in)
+        if ctx.needs_input_grad[1]:
+            grad_weight = torch.zeros_like(w2d)
+        if ctx.needs_input_grad[0]:
+            grad_padded = torch.zeros_like(padded)
+        for rows in _row_chunks(n_out, k * c_in):
+            index = nbr[rows].reshape(-1)
+            if grad_weight is not None:
+                cols = padded[index].view(-1, k * c_in)  # (n, K C_in)
+                grad_weight.addmm_(cols.t(), grad_out[rows])
+            if grad_padded is not None:
+                grad_cols = torch.mm(grad_out[rows], w2d.t()).view(-1, c_in)  # (n K, C_in)
+                grad_padded.index_add_(0, index, grad_cols)
+        if grad_padded is not None:
+            grad_feats = grad_padded[:-1]
+        if grad_weight is not None:
+            grad_weight = grad_weight.view(k, c_in, c_out)
+        return grad_feats, grad_weight, None
+
+
+class _GroupedPairs(torch.autograd.Function):
+    """Only the existing (input, output) pairs: one gather, one mm per offset on slices, one scatter-add.
+
+    Pairs are sorted by kernel offset (``counts[k]`` pairs each), so each offset's rows are a contiguous
+    slice of the gathered matrix. The gather is recomputed in backward instead of being stored.
+    """
+
+    @staticmethod
+    def forward(ctx, feats, weight, in_rows, out_rows, counts: list[int], n_out: int):
+        gathered = feats.index_select(0, in_rows)  # (P, C_in)
+        products = feats.new_empty(in_rows.numel(), weight.shape[2])  # (P, C_out)
+        start = 0
+        for k, count in enumerate(counts):
+            if count:
+                torch.mm(gathered[start : start + count], weight[k], out=products[start : start + count])
+            start += count
+        out = feats.new_zeros(n_out, weight.shape[2]).index_add_(0, out_rows, products)
+        ctx.save_for_backward(feats, weight, in_rows, out_rows)
+        ctx.counts = counts
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        feats, weight, in_rows, out_rows = ctx.saved_tensors
+        grad_products = grad_out.index_select(0, out_rows)  # (P, C_out)
+        need_feats, need_weight = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        gathered = feats.index_select(0, in_rows) if need_weight else None  # (P, C_in)
+        grad_gathered = feats.new_empty(in_rows.numel(), weight.shape[1]) if need_feats else None
+        grad_weight = torch.zeros_like(weight) if need_weight else None
+        start = 0
+        for k, count in enumerate(ctx.counts):
+            rows = slice(start, start + count)
+            if count and gathered is not None:
+                torch.mm(gathered[rows].t(), grad_products[rows], out=grad_weight[k])
+            if count and grad_gathered is not None:
+                torch.mm(grad_products[rows], weight[k].t(), out=grad_gathered[rows])
+            start += count
+        grad_feats = None
+        if grad_gathered is not None:
+            grad_feats = torch.zeros_like(feats).index_add_(0, in_rows, grad_gathered)
+        return grad_feats, grad_weight, None, None, None, None
+
+
+def _pairs(nbr: torch.Tensor, n_in: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """(N_out, K) table -> (input rows, output rows) of the existing pairs sorted by offset, counts per offset."""
+    valid_t = (nbr < n_in).t()  # (K, N_out)
+    offset, out_rows = valid_t.nonzero(as_tuple=True)  # row-major: sorted by offset, then output row
+    in_rows = nbr[out_rows, offset]
+    counts = valid_t.sum(dim=1).tolist()
+    return in_rows, out_rows, counts
+
+
+def apply_kernel_map(
+    feats: torch.Tensor,
+    weight: torch.Tensor,
+    nbr: torch.Tensor,
+    algorithm: str = "gemm",
+    pairs: tuple[torch.Tensor, torch.Tensor, list[int]] | None = None,
+) -> torch.Tensor:
+    """(N_in, C_in) features, (K, C_in, C_out) weights, (N_out, K) table -> (N_out, C_out).
+
+    ``pairs`` (from ``_pairs``) may be passed in to reuse a cached conversion for "grouped".
+    """
+    if algorithm == "auto":
+        small = feats.shape[1] <= _AUTO_GEMM_MAX_CHANNELS or nbr.shape[0] <= _AUTO_GEMM_MAX_ROWS
+        algorithm = "gemm" if small else "grouped"
+    if algorithm == "gemm":
+        return _GatherGemm.apply(feats, weight, nbr)
+    if algorithm == "grouped":
+        in_rows, out_rows, counts = _pairs(nbr, feats.shape[0]) if pairs is None else pairs
+        return _GroupedPairs.apply(feats, weight, in_rows, out_rows, counts, nbr.shape[0])
+    if algorithm == "naive":
+        n_in = feats.shape[0]
+        out = feats.new_zeros(nbr.shape[0], weight.shape[2])
+        for k in range(nbr.shape[1]):
+            out_rows = (nbr[:, k] < n_in).nonzero().squeeze(1)
+            if out_rows.numel():
+                out = out.index_add(0, out_rows, feats[nbr[out_rows, k]] @ weight[k])
+        return out
+    raise ValueError(f"unknown sparse conv algorithm {algorithm!r}; choose one of {ALGORITHMS}")
+
+
+# ------------------------------------------------------------------------------------------------------
+# Modules
+
+
+def _kaiming_fan_out(weight: torch.Tensor) -> None:
+    """Kaiming-normal, fan_out = K x C_out, ReLU gain (ME's init of MinkowskiConvolution)."""
+    k, _, c_out = weight.shape
+    with torch.no_grad():
+        weight.normal_(0.0, math.sqrt(2.0 / (k * c_out)))
+
+
+class SparseConv(nn.Module):
+    """Sparse 3-D convolution without bias.
+
+    kernel_size odd, stride 1: submanifold (output on the input voxels). kernel_size 2, stride 2: strided
+    conv onto the parent voxels floor(c / 2s) x 2s. kernel_size 1: per-voxel linear map.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1) -> None:
+        super().__init__()
+        if stride == 2 and kernel_size != 2:
+            raise ValueError("strided sparse conv supports only kernel_size 2 (k2 s2)")
+        if stride == 1 and kernel_size % 2 != 1:
+            raise ValueError(f"stride-1 sparse conv needs an odd kernel, got {kernel_size}")
+        if stride not in (1, 2):
+            raise ValueError(f"stride must be 1 or 2, got {stride}")
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.kernel_size, self.stride = kernel_size, stride
+        self.algorithm = "auto"
+        volume = kernel_size**3
+        self.weight = nn.Parameter(torch.empty(volume, in_channels, out_channels))  # (K, C_in, C_out)
+        _kaiming_fan_out(self.weight)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        if x.feats.shape[1] != self.in_channels:
+            raise ValueError(f"expected {self.in_channels} input channels, got {x.feats.shape[1]}")
+        if self.kernel_size == 1:
+            return x.replace_feats(x.feats @ self.weight[0])
+        if self.stride == 1:
+            name = f"subm{self.kernel_size}"
+            nbr = submanifold_map(x, self.kernel_size)
+            feats = apply_kernel_map(
+                x.feats, self.weight, nbr, self.algorithm, pairs=self._pairs(x, name, nbr)
+            )
+            return x.replace_feats(feats)
+        dmap = down_map(x)
+        pairs = self._pairs(x, "down", dmap.nbr)
+        feats = apply_kernel_map(x.feats, self.weight, dmap.nbr, self.algorithm, pairs=pairs)
+        return SparseTensor(dmap.parent_coords, feats, 2 * x.stride, x.batch_size)
+
+    def _pairs(self, x: SparseTensor, name: str, nbr: torch.Tensor):
+        """The table as offset-sorted pairs (cached next to it) when the grouped algorithm may run."""
+        if self.algorithm not in ("auto", "grouped"):
+            return None
+        if f"{name}_pairs" not in x.cache:
+            x.cache[f"{name}_pairs"] = _pairs(nbr, x.coords.shape[0])
+        return x.cache[f"{name}_pairs"]
+
+    def extra_repr(self) -> str:
+        return (
+            f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
+            f"stride={self.stride}, algorithm={self.algorithm!r}"
+        )
+
+
+class SparseConvTranspose(nn.Module):
+    """k2 s2 transposed conv from stride 2s back onto the existing voxels of a stride-s tensor.
+
+    Every fine voxel receives its parent's features through the weight of its offset (ME's transposed conv
+    with ``expand_coordinates=False``): one GEMM at the coarse level, then one gather.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.weight = nn.Parameter(torch.empty(8, in_channels, out_channels))  # (K, C_in, C_out)
+        bound = 1.0 / math.sqrt(out_channels * 8)  # ME's default init for transposed convs
+        with torch.no_grad():
+            self.weight.uniform_(-bound, bound)
+
+    def forward(self, coarse: SparseTensor, fine: SparseTensor) -> SparseTensor:
+        parent, offset = up_map(coarse, fine)
+        per_offset = coarse.feats @ self.weight.permute(1, 0, 2).reshape(self.in_channels, -1)
+        per_offset = per_offset.view(-1, self.out_channels)  # (Np 8, C_out), row = parent 8 + offset
+        feats = per_offset.index_select(0, parent * 8 + offset)  # (N_fine, C_out)
+        return SparseTensor(fine.coords, feats, fine.stride, fine.batch_size, fine.cache)
+
+
+class SparseBatchNorm(nn.BatchNorm1d):
+    """BatchNorm1d over all voxels of the batch (MinkowskiBatchNorm)."""
+
+    def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
+        return x.replace_feats(super().forward(x.feats))
+
+
+class SparseReLU(nn.Module):
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace_feats(torch.relu(x.feats))
+
+
+def segment_mean(feats: torch.Tensor, batch: torch.Tensor, batch_size: int) -> torch.Tensor:
+    """(N, C) features, (N,) scan index -> (B, C) per-scan means (0 for scans without voxels)."""
+    sums = feats.new_zeros(batch_size, feats.shape[1]).index_add(0, batch, feats)  # (B, C)
+    counts = torch.bincount(batch, minlength=batch_size).clamp_(min=1).to(feats.dtype)
+    return sums / counts[:, None]
+
+
+def eca_kernel_size(channels: int, gamma: float = 2.0, beta: float = 1.0) -> int:
+    """ECA-Net's adaptive kernel: floor((log2 C + b) / gamma), made odd (3 for 32/64 ch., 5 for 128)."""
+    t = int(abs((math.log2(channels) + beta) / gamma))
+    return t if t % 2 else t + 1
+
+
+class SparseECA(nn.Module):
+    """Efficient channel attention per scan: mean pool, Conv1d over channels, sigmoid, rescale."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        k = eca_kernel_size(channels)
+        self.conv = nn.Conv1d(1, 1, kernel_size=k, padding=(k - 1) // 2, bias=False)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        pooled = segment_mean(x.feats, x.batch_index, x.batch_size)  # (B, C)
+        gate = torch.sigmoid(self.conv(pooled[:, None, :]))[:, 0, :]  # (B, C)
+        return x.replace_feats(x.feats * gate[x.batch_index])
+
+
+def set_conv_algorithm(module: nn.Module, algorithm: str) -> None:
+    """Switch every SparseConv inside ``module`` to ``algorithm`` (one of ``ALGORITHMS``)."""
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"unknown sparse conv algorithm {algorithm!r}; choose one of {ALGORITHMS}")
+    for m in module.modules():
+        if isinstance(m, SparseConv):
+            m.algorithm = algorithm

@@ -1,0 +1,259 @@
+"""Window keys, spherical coordinates and relative-position indices of the local spherical transformer.
+
+NETWORK.md 3.2-3.5 and 11.2, with the fixes of section 10: windows are anchored at a fixed origin (cubic at
+voxel coordinate 0, spherical at (0 deg, 0 deg, 0)), theta wraps at 360 deg, RPE bins are clamped in both
+branches. Everything here works on integer voxel coordinates; nothing needs gradients.
+
+A `WindowPlan` groups the tokens of one level into windows and the windows into power-of-two size buckets,
+so the attention can run as a handful of padded batched products. Plans are cached in `SparseTensor.cache`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+RPE_BINS = 24  # bins per window axis (quant in [0, 23])
+CUBIC_TABLE_ROWS = 2 * RPE_BINS - 1  # relative index quant_i - quant_j + 23 in [0, 46]
+SPHERICAL_TABLE_ROWS = 2 * RPE_BINS  # the radial axis reaches index 47
+RADIAL_RPE_STEP = 0.0125  # a, in voxel units (0.05 x 0.25 in sptr)
+
+Bucketing = Literal["pow2", "global"]
+
+
+def spherical_coords(xyz: Tensor) -> Tensor:
+    """(N, 3) voxel coordinates (sensor at the origin) -> (N, 3) float64 [theta_deg, beta_deg, r].
+
+    theta = atan2(y, x) + 180 deg wrapped into [0, 360) (the cut is the -x axis); beta = polar angle from +z
+    in [0, 180]; r in the units of ``xyz``.
+    """
+    p = xyz.to(torch.float64)
+    x, y, z = p.unbind(1)
+    theta = torch.remainder(torch.rad2deg(torch.atan2(y, x)) + 180.0, 360.0)
+    theta = torch.where(theta >= 360.0, theta - 360.0, theta)  # remainder of -tiny rounds up to 360
+    beta = torch.rad2deg(torch.atan2(torch.hypot(x, y), z))
+    r = torch.linalg.vector_norm(p, dim=1)
+    return torch.stack([theta, beta, r], dim=1)
+
+
+def window_indices(values: Tensor, size: tuple[float, float, float]) -> Tensor:
+    """(N, 3) positions -> (N, 3) int64 window index floor(p / w) per axis (origin 0; w = inf -> 0)."""
+    w = torch.tensor(size, dtype=torch.float64, device=values.device)
+    return torch.floor(values.to(torch.float64) / w).to(torch.int64)
+
+
+def rpe_quant(values: Tensor, size: tuple[float, ...]) -> Tensor:
+    """(N, k) positions -> (N, k) int64 bin of each position inside its window, in [0, 23].
+
+    quant = floor((p mod w) / (w / 24)); the clamp catches (p mod w) / (w / 24) rounding to 24 (bug 12).
+    """
+    w = torch.tensor(size, dtype=torch.float64, device=values.device)
+    offset = torch.remainder(values.to(torch.float64), w)
+    return torch.floor(offset / (w / RPE_BINS)).to(torch.int64).clamp_(0, RPE_BINS - 1)
+
+
+def radial_rpe_index(dr: Tensor, step: float = RADIAL_RPE_STEP) -> Tensor:
+    """Delta r = r_i - r_j (query minus key) -> int64 table row in [0, 47], exponential bins.
+
+    For |dr| / a = x in [2^n - 2, 2^(n+1) - 2): bin k = 2n - 2, plus 1 if x >= 3 * 2^(n-1) - 2 (bin widths
+    a, a, 2a, 2a, 4a, ...). Row 24 + k for dr >= 0, 23 - k for dr < 0, clamped to the table.
+    frexp gives n exactly: x + 2 = mantissa * 2^e with mantissa in [0.5, 1), so n = e - 1 and the upper
+    half of the octave is mantissa >= 0.75.
+    """
+    x = dr.abs().to(torch.float64) / step
+    mantissa, exponent = torch.frexp(x + 2.0)
+    k = 2 * (exponent.to(torch.int64) - 1) - 2 + (mantissa >= 0.75).to(torch.int64)
+    index = torch.where(dr >= 0, RPE_BINS + k, RPE_BINS - 1 - k)
+    return index.clamp_(0, SPHERICAL_TABLE_ROWS - 1)
+
+
+def linear_window_key(batch: Tensor, indices: Tensor) -> Tensor:
+    """(N,) batch and (N, k) int64 window indices -> (N,) int64 key, injective per (batch, window)."""
+    key = torch.zeros_like(batch)
+    extent_total = 1
+    for column in [batch, *indices.unbind(1)]:
+        low = int(column.min())
+        extent = int(column.max()) - low + 1
+        extent_total *= extent
+        if extent_total >= 2**62:
+            raise ValueError(
+                "helios_lpr.model.windows: window indices span too wide a range for an int64 key "
+                f"(extent product {extent_total}); are the coordinates in voxel units?"
+            )
+        key = key * extent + (column - low)
+    return key
+
+
+@dataclass
+class WindowBucket:
+    """Windows whose padded capacity is S tokens.
+
+    tokens: (W, S) int64 token rows; padded slots repeat the window's first token (finite values).
+    valid: (W, S) bool, False on padded slots (the key-padding mask).
+    rpe: (W, S, S, 3) int64 flat table rows a * L + r_a(i, j) for query i, key j (None until requested).
+    """
+
+    tokens: Tensor
+    valid: Tensor
+    rpe: Tensor | None = None
+
+
+@dataclass
+class WindowPlan:
+    """One window partition of the tokens of one level.
+
+    buckets: size buckets (ascending capacity). scatter: (N,) rows of each token in the concatenation of
+    ``bucket_output[bucket.valid]`` over buckets. window_sizes: (num_windows,) tokens per window.
+    coords: the coordinate tensor the plan was built for (identity-checked by the cache).
+    """
+
+    buckets: list[WindowBucket]
+    scatter: Tensor
+    window_sizes: Tensor
+    coords: Tensor
+    rpe_rows: int = 0
+    _rpe_ready: bool = field(default=False, repr=False)
+
+    def size_histogram(self) -> dict[int, int]:
+        """{window size: number of windows}."""
+        sizes, counts = torch.unique(self.window_sizes, return_counts=True)
+        return {int(s): int(c) for s, c in zip(sizes.tolist(), counts.tolist(), strict=True)}
+
+
+def group_windows(key: Tensor, coords: Tensor, bucketing: Bucketing = "pow2") -> WindowPlan:
+    """(N,) window keys -> WindowPlan: unique/inverse, stable sort, bucket by capacity.
+
+    "pow2": capacity = next power of two >= window size; "global": every window padded to the largest one
+    (the reference the benchmark compares against).
+    """
+    n = key.shape[0]
+    device = key.device
+    _, inverse, counts = torch.unique(key, sorted=True, return_inverse=True, return_counts=True)
+    order = torch.argsort(inverse, stable=True)  # tokens grouped by window, row order kept inside
+    window_of_sorted = inverse[order]
+    start = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(n, device=device) - start[window_of_sorted]  # position inside the window
+    if bucketing == "pow2":
+        capacity = torch.pow(2, torch.ceil(torch.log2(counts.to(torch.float64)))).to(torch.int64)
+    elif bucketing == "global":
+        capacity = torch.full_like(counts, int(counts.max()))
+    else:
+        raise ValueError(f"helios_lpr.model.windows: unknown bucketing {bucketing!r} (pow2 | global)")
+
+    buckets: list[WindowBucket] = []
+    rank = torch.empty_like(counts)
+    for s in torch.unique(capacity).tolist():
+        windows = torch.nonzero(capacity == s).squeeze(1)  # (W,)
+        rank[windows] = torch.arange(windows.shape[0], device=device)
+        member = capacity[window_of_sorted] == s
+        rows, cols = rank[window_of_sorted[member]], slot[member]
+        tokens = order[start[windows]].unsqueeze(1).repeat(1, s)  # (W, S) padded with the first token
+        tokens[rows, cols] = order[member]
+        valid = torch.zeros(windows.shape[0], s, dtype=torch.bool, device=device)
+        valid[rows, cols] = True
+        buckets.append(WindowBucket(tokens, valid))
+
+    concatenated = torch.cat([b.tokens[b.valid] for b in buckets])  # row-major: window, then slot
+    scatter = torch.empty_like(concatenated)
+    scatter[concatenated] = torch.arange(n, device=device)
+    return WindowPlan(buckets, scatter, counts, coords)
+
+
+def _separable_rpe(quant: Tensor, tokens: Tensor) -> Tensor:
+    """(N, k) bins, (W, S) tokens -> (W, S, S, k) relative rows quant_i - quant_j + 23 (in [0, 46])."""
+    q = quant[tokens]  # (W, S, k)
+    return q.unsqueeze(2) - q.unsqueeze(1) + (RPE_BINS - 1)
+
+
+def _flatten_rows(rpe: Tensor, rows: int) -> Tensor:
+    """(W, S, S, 3) per-axis rows -> flat rows a * L + r_a of a table viewed as (3 L, ...)."""
+    return rpe + torch.arange(3, device=rpe.device) * rows
+
+
+@dataclass(frozen=True)
+class CubicWindows:
+    """Cubic windows of edge ``size`` voxel units, anchored at coordinate 0."""
+
+    size: float
+
+    @property
+    def table_rows(self) -> int:
+        return CUBIC_TABLE_ROWS
+
+    def cache_key(self, bucketing: Bucketing) -> str:
+        return f"attention/cubic/{self.size!r}/{bucketing}"
+
+    def plan(self, coords: Tensor, bucketing: Bucketing) -> WindowPlan:
+        xyz = coords[:, 1:]
+        w = (self.size,) * 3
+        key = linear_window_key(coords[:, 0], window_indices(xyz, w))
+        return group_windows(key, coords, bucketing)
+
+    def add_rpe(self, plan: WindowPlan) -> None:
+        quant = rpe_quant(plan.coords[:, 1:], (self.size,) * 3)
+        for bucket in plan.buckets:
+            bucket.rpe = _flatten_rows(_separable_rpe(quant, bucket.tokens), CUBIC_TABLE_ROWS)
+
+
+@dataclass(frozen=True)
+class SphericalWindows:
+    """Spherical windows (theta_deg, beta_deg, r units) anchored at (0, 0, 0); r = inf: full-radius wedges."""
+
+    theta_deg: float
+    beta_deg: float
+    r: float
+    radial_step: float = RADIAL_RPE_STEP
+
+    @property
+    def table_rows(self) -> int:
+        return SPHERICAL_TABLE_ROWS
+
+    def cache_key(self, bucketing: Bucketing) -> str:
+        return f"attention/spherical/{self.theta_deg!r},{self.beta_deg!r},{self.r!r}/{bucketing}"
+
+    def plan(self, coords: Tensor, bucketing: Bucketing) -> WindowPlan:
+        sph = spherical_coords(coords[:, 1:])
+        key = linear_window_key(coords[:, 0], window_indices(sph, (self.theta_deg, self.beta_deg, self.r)))
+        return group_windows(key, coords, bucketing)
+
+    def add_rpe(self, plan: WindowPlan) -> None:
+        sph = spherical_coords(plan.coords[:, 1:])
+        quant = rpe_quant(sph[:, :2], (self.theta_deg, self.beta_deg))  # angles: bins inside the window
+        r = sph[:, 2]
+        for bucket in plan.buckets:
+            angular = _separable_rpe(quant, bucket.tokens)  # (W, S, S, 2)
+            rt = r[bucket.tokens]  # (W, S)
+            radial = radial_rpe_index(rt.unsqueeze(2) - rt.unsqueeze(1), self.radial_step)  # (W, S, S)
+            rpe = torch.cat([angular, radial.unsqueeze(-1)], dim=-1)  # (W, S, S, 3)
+            bucket.rpe = _flatten_rows(rpe, SPHERICAL_TABLE_ROWS)
+
+
+Windows = CubicWindows | SphericalWindows
+
+
+def cached_plan(
+    cache: dict, coords: Tensor, windows: Windows, bucketing: Bucketing = "pow2", rpe: bool = False
+) -> WindowPlan:
+    """The plan of ``windows`` over ``coords``, built once per level and kept in ``cache``.
+
+    A cached plan is reused only for the very same coordinate tensor (the SparseTensor's coords).
+    """
+    key = windows.cache_key(bucketing)
+    plan = cache.get(key)
+    if plan is None or plan.coords is not coords:
+        plan = windows.plan(coords, bucketing)
+        plan.rpe_rows = windows.table_rows
+        cache[key] = plan
+    if rpe and not plan._rpe_ready:
+        windows.add_rpe(plan)
+        plan._rpe_ready = True
+    return plan
+
+
+def expanded_angles(angles_deg: tuple[float, float], level: int, expansion: float) -> tuple[float, float]:
+    """Spherical window angles at ``level``: x expansion^level (r is never expanded)."""
+    factor = expansion**level
+    return (angles_deg[0] * factor, angles_deg[1] * factor)

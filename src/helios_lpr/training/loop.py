@@ -1,0 +1,350 @@
+"""The training loop (NETWORK.md 9): Adam + MultiStepLR, pair batches, multistage backprop,
+per-epoch validation, best/last checkpoints, exact resume, DDP.
+
+Randomness is derived per step from (seed, epoch, step[, element, rank]): augmentation draws come
+from fresh numpy Generators and dropout from a reseeded torch generator, so a run resumed from any
+checkpoint repeats the uninterrupted run bit for bit, and a scan's augmentation does not depend on
+how the batch is split across ranks.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from helios_lpr.config import HeliosConfig, write_config
+from helios_lpr.losses import build_loss, masks_from_overlap
+from helios_lpr.training import distributed
+from helios_lpr.training.augmentation import AugmentConfig, augment_scan, batch_transform
+from helios_lpr.training.checkpoint import restore_training, save_checkpoint, unwrap
+from helios_lpr.training.multistage import multistage_step
+from helios_lpr.training.sampler import PairBatchSampler
+
+Validator = Callable[[nn.Module], dict[str, float]]  # model -> {"val_ar1": ...}
+
+
+class PairData(Protocol):
+    """A PairIndex: positives for the sampler, overlaps for the masks."""
+
+    has_positive: np.ndarray
+
+    def positives(self, i: int) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def overlap_block(self, indices: np.ndarray) -> np.ndarray: ...
+
+
+class ScanData(Protocol):
+    def load_many(self, indices: list[int]) -> list[np.ndarray]: ...  # (N_i, 3) in /100 units
+
+
+@dataclass
+class TrainData:
+    pairs: PairData
+    scans: ScanData
+
+
+@dataclass
+class LoopState:
+    """Counters and logs carried by every training checkpoint."""
+
+    global_step: int = 0
+    epoch_sums: dict[str, float] | None = None
+    epoch_steps: int = 0
+    best_metric: float | None = None
+    best_epoch: int | None = None
+    epoch_rows: list[dict[str, Any]] | None = None
+    step_rows: list[dict[str, Any]] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"train.device={name!r} but no CUDA device is available")
+    return torch.device(name)
+
+
+def step_seed(*keys: int) -> int:
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
+
+
+def build_optimizer(model: nn.Module, config: HeliosConfig) -> tuple[Any, Any]:
+    cfg = config.train
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, cfg.milestones, gamma=cfg.gamma)
+    return optimizer, scheduler
+
+
+def augment_share(
+    scans: list[np.ndarray],
+    indices: list[int],
+    positions: list[int],
+    keys: tuple[int, ...],
+    cfg: AugmentConfig,
+) -> list[np.ndarray]:
+    """Augment this rank's scans; draws depend on (keys, batch position) only, not on the rank."""
+    out = []
+    transform = batch_transform(np.random.default_rng([*keys, 1]), cfg).astype(np.float32)
+    for xyz, position in zip(scans, positions, strict=True):
+        rng = np.random.default_rng([*keys, 2, position])
+        out.append((augment_scan(xyz, rng, cfg) @ transform.T).astype(np.float32))
+    return out
+
+
+class Trainer:
+    """One training run in `run_dir`; `fit()` runs it to the configured number of epochs."""
+
+    def __init__(
+        self,
+        model: nn.Module,
+        config: HeliosConfig,
+        data: TrainData,
+        run_dir: str | Path,
+        validate: Validator | None = None,
+        progress: bool = True,
+        device: torch.device | None = None,
+    ) -> None:
+        self.config = config
+        self.cfg = config.train
+        self.data = data
+        self.run_dir = Path(run_dir)
+        self.validate = validate
+        self.progress = progress
+        self.dist = distributed.current()
+        self.device = device or resolve_device(self.cfg.device)
+        self.model = distributed.wrap(model.to(self.device), self.device, self.dist)
+        self.optimizer, self.scheduler = build_optimizer(model, config)
+        self.sampler = PairBatchSampler(data.pairs, self.cfg.batch_size, seed=self.cfg.seed)
+        self.loss_fn = build_loss(config.loss)
+        self.augment = AugmentConfig(block_scale=tuple(self.cfg.block_scale))
+        self.state = LoopState(epoch_sums={}, epoch_rows=[], step_rows=[])
+        use_amp = self.cfg.amp and self.device.type == "cuda"
+        self.autocast: Callable[[], Any] = (
+            (lambda: torch.autocast("cuda", dtype=torch.bfloat16))
+            if use_amp
+            else contextlib.nullcontext
+        )
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    @property
+    def last_path(self) -> Path:
+        return self.run_dir / "last.safetensors"
+
+    def save_last(self) -> None:
+        if not self.dist.is_main:
+            return
+        state = {"sampler": self.sampler.state_dict(), "loop": self.state.to_json()}
+        save_checkpoint(
+            self.last_path, self.model, self.config, self.optimizer, self.scheduler, state
+        )
+
+    def resume(self) -> None:
+        """Continue from run_dir/last.safetensors (weights, optimizer, scheduler, sampler, logs)."""
+        state = restore_training(self.last_path, self.model, self.optimizer, self.scheduler)
+        self.sampler.load_state_dict(state["sampler"])
+        self.state = LoopState(**state["loop"])
+        self._write_logs()
+
+    # -- one step ------------------------------------------------------------------------------
+    def train_step(self, batch: list[int]) -> dict[str, float]:
+        epoch, position = self.sampler.epoch, self.sampler.position - 1
+        seed = self.cfg.seed
+        pairs = self.data.pairs
+        ov = pairs.overlap_block(np.asarray(batch, dtype=np.int64))  # (B, B)
+        mining = self.config.mining
+        masks = masks_from_overlap(ov, batch, mining.positive_overlap, mining.negative_overlap)
+        mine = distributed.share(list(range(len(batch))), self.dist)  # batch positions of this rank
+        scans = self.data.scans.load_many([batch[p] for p in mine])
+        if self.cfg.augment:
+            scans = augment_share(scans, batch, mine, (seed, epoch, position), self.augment)
+        points = [torch.from_numpy(np.ascontiguousarray(s)).to(self.device) for s in scans]
+        torch.manual_seed(step_seed(seed, epoch, position, 3, self.dist.rank))  # dropout draws
+        self.model.train()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss, terms = multistage_step(
+            self.model,
+            points,
+            self.loss_fn,
+            masks.to(self.device),
+            self.cfg.chunk_size,
+            self.autocast,
+        )
+        self.optimizer.step()
+        return {**terms, "loss": float(loss)}
+
+    # -- logs ----------------------------------------------------------------------------------
+    def _write_csv(self, name: str, rows: list[dict[str, Any]]) -> None:
+        if not self.dist.is_main or not rows:
+            return
+        fields = list(dict.fromkeys(k for row in rows for k in row))
+        tmp = self.run_dir / f".{name}.tmp"
+        with tmp.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(rows)
+        tmp.replace(self.run_dir / name)
+
+    def _write_logs(self) -> None:
+        self._write_csv("metrics.csv", self.state.epoch_rows or [])
+        self._write_csv("steps.csv", self.state.step_rows or [])
+
+    def _end_epoch(self, seconds: float, complete: bool) -> dict[str, Any]:
+        steps = max(self.state.epoch_steps, 1)
+        row: dict[str, Any] = {
+            "epoch": self.sampler.epoch + 1,
+            "steps": self.state.epoch_steps,
+            "complete": complete,
+            "lr": self.optimizer.param_groups[0]["lr"],
+            **{k: v / steps for k, v in (self.state.epoch_sums or {}).items()},
+            "seconds": round(seconds, 2),
+        }
+        if (
+            self.validate is not None
+            and self.dist.is_main
+            and (
+                not complete
+                or (self.sampler.epoch + 1) % self.cfg.val_every == 0
+                or self.sampler.epoch + 1 == self.cfg.epochs
+            )
+        ):
+            metrics = self.validate(unwrap(self.model))
+            row.update(metrics)
+        distributed.barrier()
+        if complete:
+            self.scheduler.step()
+            self.sampler.advance_epoch()
+            self.state.epoch_sums, self.state.epoch_steps = {}, 0
+        self.state.epoch_rows = [
+            r for r in (self.state.epoch_rows or []) if r["epoch"] != row["epoch"]
+        ] + [row]
+        self._update_best(row)
+        self.save_last()
+        self._write_logs()
+        return row
+
+    def _update_best(self, row: dict[str, Any]) -> None:
+        metric = row.get("val_ar1")
+        better = metric is not None and (
+            self.state.best_metric is None or metric > self.state.best_metric
+        )
+        if metric is None and self.validate is None:
+            better = True  # without validation, best = last
+        if better and self.dist.is_main:
+            self.state.best_metric, self.state.best_epoch = metric, row["epoch"]
+            save_checkpoint(
+                self.run_dir / "best.safetensors",
+                self.model,
+                self.config,
+                state={"epoch": row["epoch"], "val_ar1": metric},
+            )
+
+    # -- the loop ------------------------------------------------------------------------------
+    def fit(self, max_minutes: float | None = None) -> list[dict[str, Any]]:
+        """Train until cfg.epochs (or the time budget); returns the per-epoch rows."""
+        from tqdm import tqdm
+
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.dist.is_main and not (self.run_dir / "config.yaml").exists():
+            write_config(self.config, self.run_dir / "config.yaml")
+        budget_s = None if max_minutes is None else max_minutes * 60.0
+        start = time.monotonic()
+        stop = False
+        while self.sampler.epoch < self.cfg.epochs and not stop:
+            epoch_start = time.monotonic()
+            total = len(self.sampler)
+            bar = tqdm(
+                total=total,
+                initial=self.sampler.position,
+                disable=not self.progress or not self.dist.is_main,
+                desc=f"epoch {self.sampler.epoch + 1}/{self.cfg.epochs}",
+            )
+            for batch in self.sampler:
+                terms = self.train_step(batch)
+                self._record_step(terms)
+                bar.update(1)
+                bar.set_postfix(loss=f"{terms['loss']:.4f}")
+                if self.state.global_step % self.cfg.checkpoint_every_steps == 0:
+                    self.save_last()
+                if budget_s is not None and time.monotonic() - start > budget_s:
+                    stop = True
+                    break
+            bar.close()
+            row = self._end_epoch(time.monotonic() - epoch_start, complete=self.sampler.epoch_done)
+            if self.progress and self.dist.is_main:
+                tqdm.write(
+                    " ".join(
+                        f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                        for k, v in row.items()
+                    )
+                )
+        return list(self.state.epoch_rows or [])
+
+    def _record_step(self, terms: dict[str, float]) -> None:
+        self.state.global_step += 1
+        self.state.epoch_steps += 1
+        sums = self.state.epoch_sums if self.state.epoch_sums is not None else {}
+        for key, value in terms.items():
+            sums[key] = sums.get(key, 0.0) + value
+        self.state.epoch_sums = sums
+        row = {"step": self.state.global_step, "epoch": self.sampler.epoch + 1, **terms}
+        self.state.step_rows = [*(self.state.step_rows or []), row]
+
+
+def train(
+    config: HeliosConfig,
+    data_root: str | Path,
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    validate: bool = True,
+) -> list[dict[str, Any]]:
+    """`helios train`: cache overlaps/tuples of DATA/train (and DATA/val), build, train, checkpoint.
+
+    Under torchrun every rank calls this; rank 0 prepares the caches and writes the run folder.
+    """
+    from helios_lpr.model import build_model
+    from helios_lpr.training.dataset import ScanStore, cache_overlaps, cache_tuples
+    from helios_lpr.training.validation import SplitValidator
+
+    root = Path(data_root)
+    train_root, val_root = root / "train", root / "val"
+    if not train_root.is_dir():
+        raise ValueError(
+            f"{root}: no train/ split (expected DATASET/train/<Place><NN>-<Sensor>/...)"
+        )
+    device = resolve_device(config.train.device)
+    info = distributed.init_from_env(device.type)
+    if info.enabled and device.type == "cuda":
+        device = torch.device("cuda", info.local_rank)
+    has_val = validate and val_root.is_dir()
+    if info.is_main:  # one rank computes the caches, the others read them
+        cache_tuples(train_root, config, progress)
+        if has_val:
+            cache_overlaps(val_root, config, progress)
+    distributed.barrier()
+    from helios_lpr.overlap.mining import PairIndex
+
+    pairs = PairIndex.load(train_root / "tuples.npz")
+    scans = ScanStore(train_root, pairs.scan_paths, config.data.scale_m)
+    validator = SplitValidator(val_root, config, device) if has_val and info.is_main else None
+    torch.manual_seed(config.train.seed)  # weight initialisation
+    model = build_model(config.model.name, **config.model.overrides)
+    trainer = Trainer(model, config, TrainData(pairs, scans), run_dir, validator, progress, device)
+    if resume:
+        trainer.resume()
+    try:
+        return trainer.fit(config.train.max_minutes)
+    finally:
+        distributed.shutdown()

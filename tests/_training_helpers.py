@@ -1,0 +1,97 @@
+"""Small stand-ins for the training tests: a PointNet-ish model and an in-memory pair dataset."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+
+class TinyPointNet(nn.Module):
+    """Per-point MLP with BatchNorm, max pool per scan, dropout, linear head: (B,) list -> (B, D)."""
+
+    def __init__(self, dim: int = 8, hidden: int = 16, dropout: float = 0.3, bn: bool = True) -> None:
+        super().__init__()
+        self.descriptor_dim = dim
+        self.point_mlp = nn.Sequential(
+            nn.Linear(3, hidden), nn.BatchNorm1d(hidden) if bn else nn.Identity(), nn.ReLU(),
+            nn.Linear(hidden, 2 * hidden),
+        )
+        self.head = nn.Sequential(nn.Dropout(dropout), nn.Linear(2 * hidden, dim))
+
+    def forward(self, points: list[torch.Tensor]) -> torch.Tensor:
+        sizes = [len(p) for p in points]
+        feats = self.point_mlp(torch.cat(points) * 10.0)  # (sum N, 2h)
+        pooled = torch.stack([f.max(dim=0).values for f in torch.split(feats, sizes)])  # (B, 2h)
+        return self.head(pooled)
+
+
+class ToyPairs:
+    """N scans on a 1-D track; ov(i, j) = max(0, 1 - |x_i - x_j| / reach): a PairIndex stand-in."""
+
+    def __init__(self, n: int = 40, reach: float = 2.5, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self.x = np.sort(rng.uniform(0, n / 2, n))
+        d = np.abs(self.x[:, None] - self.x[None])
+        self.overlap = np.clip(1.0 - d / reach, 0.0, 1.0).astype(np.float32)  # (N, N)
+        off = ~np.eye(n, dtype=bool)
+        self.has_positive = ((self.overlap > 0.5) & off).any(axis=1)
+
+    def positives(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        idx = np.flatnonzero(self.overlap[i] > 0.5)
+        idx = idx[idx != i]
+        return idx, self.overlap[i, idx]
+
+    def overlap_block(self, indices) -> np.ndarray:
+        idx = np.asarray(indices)
+        return self.overlap[np.ix_(idx, idx)].copy()
+
+
+class ToyScans:
+    """Scan i: landmarks of the world seen from x_i, with a per-scan point count; /100 units."""
+
+    def __init__(self, pairs: ToyPairs, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self.landmarks = rng.uniform([-5, -5, 0], [pairs.x.max() + 5, 5, 2], (300, 3))
+        self.x = pairs.x
+        self.seed = seed
+
+    def load_many(self, indices) -> list[np.ndarray]:
+        out = []
+        for i in indices:
+            rng = np.random.default_rng([self.seed, int(i)])
+            local = self.landmarks - np.array([self.x[int(i)], 0.0, 0.0])
+            near = local[np.linalg.norm(local[:, :2], axis=1) < 6.0]
+            n = int(rng.integers(20, 40))
+            pick = near[rng.integers(len(near), size=n)] + rng.normal(0, 0.05, (n, 3))
+            out.append((pick / 100.0).astype(np.float32))
+        return out
+
+
+def toy_validator(pairs: ToyPairs, scans: ToyScans):
+    """Recall@1 of nearest-descriptor retrieval over all toy scans (true: ov > 0.5)."""
+    clouds = scans.load_many(range(len(pairs.x)))
+
+    def validate(model: nn.Module) -> dict[str, float]:
+        was = model.training
+        model.eval()
+        with torch.no_grad():
+            desc = model([torch.from_numpy(c) for c in clouds])
+        model.train(was)
+        d = torch.cdist(desc, desc).fill_diagonal_(float("inf"))
+        top1 = d.argmin(dim=1).numpy()
+        hits = pairs.overlap[np.arange(len(top1)), top1] > 0.5
+        return {"val_ar1": float(hits[pairs.has_positive].mean())}
+
+    return validate
+
+
+TOY_OVERRIDES = [
+    "train.batch_size=8",
+    "train.chunk_size=3",
+    "train.epochs=3",
+    "train.milestones=[2]",
+    "train.checkpoint_every_steps=3",
+    "loss.tsap_tau=0.1",
+    "model.name=tiny-test",
+]

@@ -1,0 +1,156 @@
+"""Training loop: run folder, metrics, schedule, best/last checkpoints, load_model, budget, resume."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from _training_helpers import TOY_OVERRIDES, TinyPointNet, ToyPairs, ToyScans, toy_validator
+
+from helios_lpr.config import HeliosConfig, apply_overrides, load_config
+from helios_lpr.model import registry
+from helios_lpr.training.checkpoint import load_model, read_checkpoint, save_checkpoint
+from helios_lpr.training.loop import TrainData, Trainer
+
+TESTS = Path(__file__).resolve().parent
+
+
+def make_trainer(run: Path, overrides: list[str] = (), validate: bool = True) -> Trainer:
+    cfg = apply_overrides(HeliosConfig(), [*TOY_OVERRIDES, *overrides])
+    pairs = ToyPairs(40)
+    scans = ToyScans(pairs)
+    torch.manual_seed(0)
+    model = TinyPointNet()
+    val = toy_validator(pairs, scans) if validate else None
+    return Trainer(model, cfg, TrainData(pairs, scans), run, val, progress=False,
+                   device=torch.device("cpu"))
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open() as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_fit_writes_the_run_folder_and_follows_the_schedule(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    trainer = make_trainer(run)
+    rows = trainer.fit()
+    assert {p.name for p in run.iterdir()} == {
+        "config.yaml", "last.safetensors", "best.safetensors", "metrics.csv", "steps.csv"
+    }
+    metrics = read_csv(run / "metrics.csv")
+    assert [int(r["epoch"]) for r in metrics] == [1, 2, 3] == [r["epoch"] for r in rows]
+    for key in ("loss", "tsap", "ps_guided", "sn_guided", "val_ar1", "lr", "steps"):
+        assert key in metrics[0]
+    # MultiStepLR([2]): epochs 1-2 at 1e-3, epoch 3 at 1e-4 (the lr column is the epoch's lr).
+    assert [float(r["lr"]) for r in metrics] == pytest.approx([1e-3, 1e-3, 1e-4])
+    steps = read_csv(run / "steps.csv")
+    assert len(steps) == sum(int(r["steps"]) for r in metrics) == trainer.state.global_step
+    assert load_config(run / "config.yaml") == trainer.config
+    # best.safetensors holds the epoch with the highest validation AR@1.
+    _, _, best_state = read_checkpoint(run / "best.safetensors")
+    best = max(metrics, key=lambda r: float(r["val_ar1"]))
+    assert best_state["val_ar1"] == pytest.approx(float(best["val_ar1"]))
+    # load_model rebuilds the model from the embedded config.
+    monkeypatch.setitem(registry.MODELS, "tiny-test", lambda **kw: TinyPointNet(**kw))
+    model = load_model(run / "last.safetensors")
+    for key, value in trainer.model.state_dict().items():
+        assert torch.equal(model.state_dict()[key], value)
+    assert not model.training
+    assert not list(run.glob(".*tmp*"))  # atomic writes leave no temporaries
+
+
+def test_training_reduces_the_loss(tmp_path):
+    trainer = make_trainer(tmp_path / "run", ["train.epochs=6", "train.milestones=[10]",
+                                              "train.lr=3e-3"], validate=False)
+    rows = trainer.fit()
+    assert rows[-1]["loss"] < 0.8 * rows[0]["loss"]
+
+
+def test_time_budget_stops_mid_epoch_and_resume_finishes(tmp_path):
+    run = tmp_path / "run"
+    trainer = make_trainer(run, validate=False)
+    rows = trainer.fit(max_minutes=0.0)  # stops after the first step
+    assert trainer.state.global_step == 1 and rows[-1]["complete"] is False
+    resumed = make_trainer(run, validate=False)
+    resumed.resume()
+    rows = resumed.fit()
+    assert [r["epoch"] for r in rows] == [1, 2, 3] and all(r["complete"] for r in rows)
+
+
+def test_load_model_rejects_foreign_files(tmp_path):
+    bad = tmp_path / "x.safetensors"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="x.safetensors"):
+        load_model(bad)
+    with pytest.raises(ValueError, match="does not exist"):
+        load_model(tmp_path / "missing.safetensors")
+    save_checkpoint(tmp_path / "w.safetensors", TinyPointNet(), HeliosConfig())
+    with pytest.raises(ValueError, match="no optimizer"):
+        from helios_lpr.training.checkpoint import restore_training
+
+        model = TinyPointNet()
+        opt = torch.optim.Adam(model.parameters())
+        restore_training(tmp_path / "w.safetensors", model, opt,
+                         torch.optim.lr_scheduler.MultiStepLR(opt, [1]))
+
+
+RESUME_SCRIPT = """
+import os, signal, sys
+sys.path.insert(0, {tests!r})
+import torch
+torch.set_num_threads(1)
+from _training_helpers import TOY_OVERRIDES, TinyPointNet, ToyPairs, ToyScans, toy_validator
+from helios_lpr.config import HeliosConfig, apply_overrides
+from helios_lpr.training.loop import TrainData, Trainer
+
+run, mode = sys.argv[1], sys.argv[2]
+cfg = apply_overrides(HeliosConfig(), TOY_OVERRIDES)
+pairs = ToyPairs(40)
+scans = ToyScans(pairs)
+torch.manual_seed(0)
+
+class Killed(Trainer):
+    def train_step(self, batch):
+        if mode == "kill" and self.state.global_step == 8:  # checkpoint at 6; steps 7-8 lost
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super().train_step(batch)
+
+t = Killed(TinyPointNet(), cfg, TrainData(pairs, scans), run, toy_validator(pairs, scans),
+           progress=False, device=torch.device("cpu"))
+if mode == "resume":
+    t.resume()
+t.fit()
+"""
+
+
+def test_sigkill_mid_epoch_then_resume_equals_an_uninterrupted_run(tmp_path):
+    script = tmp_path / "run_toy.py"
+    script.write_text(RESUME_SCRIPT.format(tests=str(TESTS)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+    def run(folder: Path, mode: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(script), str(folder), mode], env=env,
+                              capture_output=True, text=True, timeout=240)
+
+    full, broken = tmp_path / "full", tmp_path / "broken"
+    assert run(full, "full").returncode == 0
+    killed = run(broken, "kill")
+    assert killed.returncode == -9, killed.stderr
+    _, _, state = read_checkpoint(broken / "last.safetensors")
+    assert state["loop"]["global_step"] == 6 and state["sampler"]["position"] > 0  # mid-epoch
+    resumed = run(broken, "resume")
+    assert resumed.returncode == 0, resumed.stderr
+    a, _, _ = read_checkpoint(full / "last.safetensors")
+    b, _, _ = read_checkpoint(broken / "last.safetensors")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]  # noqa: E731
+    assert drop(read_csv(full / "metrics.csv")) == drop(read_csv(broken / "metrics.csv"))
+    assert read_csv(full / "steps.csv") == read_csv(broken / "steps.csv")

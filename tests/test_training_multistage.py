@@ -1,0 +1,87 @@
+"""Multistage backprop equals a plain backward; BN stats are updated once; dropout masks match."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _training_helpers import TinyPointNet, ToyPairs, ToyScans
+
+from helios_lpr.losses import build_loss, masks_from_overlap
+from helios_lpr.config import LossConfig
+from helios_lpr.training.multistage import frozen_batchnorm_stats, multistage_step
+
+
+def batch(b: int = 12):
+    pairs = ToyPairs(40)
+    idx = np.arange(0, 40, 40 // b)[:b]
+    pts = [torch.from_numpy(p) for p in ToyScans(pairs).load_many(idx)]
+    masks = masks_from_overlap(pairs.overlap_block(idx), idx)
+    return pts, masks
+
+
+def grads(model) -> list[torch.Tensor]:
+    return [p.grad.clone() for p in model.parameters()]
+
+
+@pytest.mark.parametrize("kind", ["helios", "tsap_all"])
+def test_multistage_equals_plain_full_batch_backward(kind):
+    pts, masks = batch()
+    loss_fn = build_loss(LossConfig(kind=kind, tsap_tau=0.1))
+    torch.manual_seed(0)
+    model = TinyPointNet(bn=False, dropout=0.0).double()
+    pts = [p.double() for p in pts]
+    plain_loss, _ = loss_fn(model(pts), masks)  # one forward of the whole batch
+    plain_loss.backward()
+    plain = grads(model)
+    model.zero_grad()
+    loss, _ = multistage_step(model, pts, loss_fn, masks, chunk_size=5)
+    assert loss.item() == pytest.approx(plain_loss.item(), abs=1e-12)
+    for a, b in zip(grads(model), plain, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+        assert a.abs().sum() > 0
+
+
+def test_multistage_with_bn_and_dropout_equals_chunked_backward():
+    pts, masks = batch()
+    loss_fn = build_loss(LossConfig(kind="helios", tsap_tau=0.1))
+    torch.manual_seed(0)
+    model = TinyPointNet(bn=True, dropout=0.5)
+    reference = TinyPointNet(bn=True, dropout=0.5)
+    reference.load_state_dict(model.state_dict())
+    # Reference: each chunk forwarded once with a graph, in the same RNG order, one backward.
+    torch.manual_seed(7)
+    out = torch.cat([reference(pts[i : i + 5]) for i in range(0, len(pts), 5)])
+    ref_loss, _ = loss_fn(out, masks)
+    ref_loss.backward()
+    torch.manual_seed(7)
+    loss, _ = multistage_step(model, pts, loss_fn, masks, chunk_size=5)
+    assert loss.item() == pytest.approx(ref_loss.item(), abs=1e-6)
+    for a, b in zip(grads(model), grads(reference), strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+    # BN running statistics moved exactly as in the reference (once per chunk, not twice).
+    for (name, a), (_, b) in zip(model.state_dict().items(), reference.state_dict().items(),
+                                 strict=True):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=0, msg=name)
+
+
+def test_without_rng_restore_dropout_would_differ():
+    # The check above is not vacuous: two forwards with different dropout draws differ.
+    pts, _ = batch()
+    model = TinyPointNet(dropout=0.5)
+    torch.manual_seed(1)
+    a = model(pts)
+    b = model(pts)
+    assert not torch.allclose(a, b)
+
+
+def test_frozen_batchnorm_stats_restores_running_stats():
+    model = TinyPointNet()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    pts, _ = batch()
+    with torch.no_grad(), frozen_batchnorm_stats(model):
+        model(pts)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    model(pts)
+    assert not torch.equal(model.point_mlp[1].running_mean, before["point_mlp.1.running_mean"])
