@@ -26,8 +26,12 @@ from helios_lpr.model.describe import to_model_input
 from helios_lpr.model.sparse import SparseConv, SparseConvTranspose, set_conv_algorithm
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
-SAMPLES = [("helipr_avia/000000.bin", "helipr-avia"), ("helipr_aeva/000000.bin", "helipr-aeva"),
-           ("kitti/hdl64_000000.bin", "kitti")]
+# (file, format names to try: the CONTRACT.md spelling first, then the reader's short name)
+SAMPLES = [
+    ("helipr_avia/000000.bin", ("helipr-avia", "avia")),
+    ("helipr_aeva/000000.bin", ("helipr-aeva", "aeva")),
+    ("kitti/hdl64_000000.bin", ("kitti",)),
+]
 
 
 def synthetic_scan(rng: np.random.Generator, n: int = 8192, radius_m: float = 80.0) -> np.ndarray:
@@ -37,7 +41,8 @@ def synthetic_scan(rng: np.random.Generator, n: int = 8192, radius_m: float = 80
     a = rng.uniform(-np.pi, np.pi, k)
     ground = np.stack([r * np.cos(a), r * np.sin(a), -1.8 + rng.normal(0, 0.05, k)], 1)
     t = rng.uniform(-radius_m, radius_m, k)
-    walls = np.stack([t, rng.choice([-12.0, 15.0], k) + rng.normal(0, 0.1, k), rng.uniform(-1.8, 8, k)], 1)
+    side = rng.choice([-12.0, 15.0], k) + rng.normal(0, 0.1, k)
+    walls = np.stack([t, side, rng.uniform(-1.8, 8, k)], 1)
     m = n - 2 * k
     centres = rng.uniform(-radius_m / 2, radius_m / 2, (20, 2))[rng.integers(0, 20, m)]
     poles = np.concatenate([centres + rng.normal(0, 0.3, (m, 2)), rng.uniform(-1.8, 8, (m, 1))], 1)
@@ -49,14 +54,18 @@ def load_scans(rng: np.random.Generator) -> tuple[list[torch.Tensor], list[str]]
     scans, names = [], []
     try:
         from helios_lpr.io import load_scan
-
-        for rel, fmt in SAMPLES:
-            if (REAL / rel).is_file():
+    except ImportError:
+        load_scan = None
+    for rel, formats in SAMPLES:
+        if load_scan is None or not (REAL / rel).is_file():
+            continue
+        for fmt in formats:
+            try:
                 scans.append(load_scan(REAL / rel, fmt))
                 names.append(rel)
-    except (ImportError, ValueError) as exc:  # readers missing or a file unreadable: fall back
-        print(f"real samples unavailable ({exc}); using synthetic scans")
-        scans, names = [], []
+                break
+            except ValueError:  # unknown format name or unreadable file: try the next name
+                continue
     if not scans:
         scans = [synthetic_scan(rng) for _ in range(3)]
         names = [f"synthetic{i}" for i in range(3)]
@@ -93,28 +102,40 @@ class StageTimer:
             h.remove()
 
 
-def time_model(model, scans, repeats: int, sync) -> float:
-    """Median ms per scan, batch 1, over ``repeats`` passes over the scans (one warm-up pass first)."""
+def time_algorithms(model, scans, algorithms, repeats: int, sync) -> dict[str, tuple[float, float]]:
+    """(median, min) ms per scan for each algorithm, batch 1.
+
+    The algorithms are interleaved scan by scan, so a burst of load from other processes hits all of them
+    alike; one warm-up pass first.
+    """
+    times: dict[str, list[float]] = {a: [] for a in algorithms}
     with torch.inference_mode():
-        for s in scans:
-            model([s])
-        times = []
+        for algorithm in algorithms:
+            set_conv_algorithm(model, algorithm)
+            for s in scans:
+                model([s])
         for _ in range(repeats):
             for s in scans:
-                sync()
-                start = time.perf_counter()
-                model([s])
-                sync()
-                times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
+                for algorithm in algorithms:
+                    set_conv_algorithm(model, algorithm)
+                    sync()
+                    start = time.perf_counter()
+                    model([s])
+                    sync()
+                    times[algorithm].append(1000 * (time.perf_counter() - start))
+    set_conv_algorithm(model, "auto")
+    return {a: (statistics.median(t), min(t)) for a, t in times.items()}
 
 
 def stage_shares(model, scans, sync) -> dict[str, float]:
     from helios_lpr.model.aggregation import SALAD
     from helios_lpr.model.attention import LocalSphericalAttention
 
-    kinds = {"sparse conv": (SparseConv, SparseConvTranspose), "attention": (LocalSphericalAttention,),
-             "aggregation": (SALAD,)}
+    kinds = {
+        "sparse conv": (SparseConv, SparseConvTranspose),
+        "attention": (LocalSphericalAttention,),
+        "aggregation": (SALAD,),
+    }
     timer = StageTimer(model, kinds, sync)
     with torch.inference_mode():
         start = time.perf_counter()
@@ -127,7 +148,9 @@ def stage_shares(model, scans, sync) -> dict[str, float]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--models", nargs="+", default=["helios-s", "helios"])
@@ -145,18 +168,16 @@ def main() -> None:
     for name in args.models:
         torch.manual_seed(0)
         model = build_model(name).to(device).eval()
-        row = {}
-        for algorithm in algorithms:
-            set_conv_algorithm(model, algorithm)
-            row[algorithm] = time_model(model, scans, args.repeats, sync)
-        set_conv_algorithm(model, "auto")
+        row = time_algorithms(model, scans, algorithms, args.repeats, sync)
         shares = stage_shares(model, scans, sync)
-        timings = ", ".join(f"{a} {ms:.1f}" for a, ms in row.items())
+        timings = ", ".join(f"{a} {med:.1f} (min {low:.1f})" for a, (med, low) in row.items())
         share_text = ", ".join(f"{k} {100 * v:.0f} %" for k, v in shares.items())
-        print(f"{name:9s} ms/scan: {timings}")
-        print(f"{'':9s} share of auto: {share_text}")
+        print(f"{name:9s} ms/scan median (min): {timings}")
+        print(f"{'':9s} share of the auto run: {share_text}")
         if "naive" in row:
-            print(f"{'':9s} ratio naive / auto: {row['naive'] / row['auto']:.2f}x")
+            med = row["naive"][0] / row["auto"][0]
+            low = row["naive"][1] / row["auto"][1]
+            print(f"{'':9s} ratio naive / auto: {med:.2f}x median, {low:.2f}x min")
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ from torch import nn
 class TinyPointNet(nn.Module):
     """Per-point MLP with BatchNorm, max pool per scan, dropout, linear head: (B,) list -> (B, D)."""
 
-    def __init__(self, dim: int = 8, hidden: int = 16, dropout: float = 0.3, bn: bool = True) -> None:
+    def __init__(self, dim: int = 8, hidden: int = 16, dropout: float = 0.0, bn: bool = True) -> None:
         super().__init__()
         self.descriptor_dim = dim
         self.point_mlp = nn.Sequential(
@@ -27,11 +27,12 @@ class TinyPointNet(nn.Module):
 
 
 class ToyPairs:
-    """N scans on a 1-D track; ov(i, j) = max(0, 1 - |x_i - x_j| / reach): a PairIndex stand-in."""
+    """N scans on a 1-D track (metres); ov(i, j) = max(0, 1 - |x_i - x_j| / reach): a PairIndex
+    stand-in."""
 
-    def __init__(self, n: int = 40, reach: float = 2.5, seed: int = 0) -> None:
+    def __init__(self, n: int = 40, reach: float = 25.0, seed: int = 0) -> None:
         rng = np.random.default_rng(seed)
-        self.x = np.sort(rng.uniform(0, n / 2, n))
+        self.x = np.sort(rng.uniform(0, 5.0 * n, n))
         d = np.abs(self.x[:, None] - self.x[None])
         self.overlap = np.clip(1.0 - d / reach, 0.0, 1.0).astype(np.float32)  # (N, N)
         off = ~np.eye(n, dtype=bool)
@@ -52,7 +53,7 @@ class ToyScans:
 
     def __init__(self, pairs: ToyPairs, seed: int = 0) -> None:
         rng = np.random.default_rng(seed)
-        self.landmarks = rng.uniform([-5, -5, 0], [pairs.x.max() + 5, 5, 2], (300, 3))
+        self.landmarks = rng.uniform([-50, -50, 0], [pairs.x.max() + 50, 50, 20], (600, 3))
         self.x = pairs.x
         self.seed = seed
 
@@ -61,9 +62,9 @@ class ToyScans:
         for i in indices:
             rng = np.random.default_rng([self.seed, int(i)])
             local = self.landmarks - np.array([self.x[int(i)], 0.0, 0.0])
-            near = local[np.linalg.norm(local[:, :2], axis=1) < 6.0]
+            near = local[np.linalg.norm(local[:, :2], axis=1) < 60.0]
             n = int(rng.integers(20, 40))
-            pick = near[rng.integers(len(near), size=n)] + rng.normal(0, 0.05, (n, 3))
+            pick = near[rng.integers(len(near), size=n)] + rng.normal(0, 0.5, (n, 3))
             out.append((pick / 100.0).astype(np.float32))
         return out
 

@@ -27,8 +27,11 @@ def test_mean_recall_is_unweighted_and_skips_none():
 
 def test_pr_curve_and_f1max_by_hand():
     # distances 1, 2, 3, 4; correct, wrong, correct, (no true neighbour, wrong)
-    curve = pr_curve(np.array([3.0, 1.0, 2.0, 4.0]), np.array([True, True, False, False]),
-                     np.array([True, True, True, False]))
+    curve = pr_curve(
+        np.array([3.0, 1.0, 2.0, 4.0]),
+        np.array([True, True, False, False]),
+        np.array([True, True, True, False]),
+    )
     np.testing.assert_allclose(curve.thresholds, [1, 2, 3, 4])
     np.testing.assert_allclose(curve.precision, [1, 1 / 2, 2 / 3, 2 / 4])
     np.testing.assert_allclose(curve.recall, [1 / 3, 1 / 3, 2 / 3, 2 / 3])

@@ -1,4 +1,4 @@
-"""The benchmark's test-set pickles: round trip, evaluation on them, and the restricted unpickler."""
+"""The benchmark's test-set pickles: round trip, evaluation on them, the restricted unpickler."""
 
 from __future__ import annotations
 
@@ -8,23 +8,33 @@ import pickle
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from _evaluation_helpers import make_location
 
+from _evaluation_helpers import make_location
 from helios_lpr.config import EvalConfig
 from helios_lpr.evaluation import evaluate
-from helios_lpr.evaluation.pickles import load_pickle, read_benchmark_pickles, write_benchmark_pickles
+from helios_lpr.evaluation.pickles import (
+    load_pickle,
+    read_benchmark_pickles,
+    write_benchmark_pickles,
+)
 
 
 def _case(rng):
-    sizes = {f"Town01-{s}": n for s, n in zip(("Aeva", "Avia", "Ouster", "Velodyne"),
-                                              (40, 38, 41, 39), strict=True)}
+    sizes = {
+        f"Town01-{s}": n
+        for s, n in zip(("Aeva", "Avia", "Ouster", "Velodyne"), (40, 38, 41, 39), strict=True)
+    }
     loc = make_location("Town", sizes)
     n = len(loc)
-    pos = np.concatenate([np.arange(len(s)) % 15 + rng.normal(0, 0.4, len(s)) for s in loc.sequences])
+    pos = np.concatenate(
+        [np.arange(len(s)) % 15 + rng.normal(0, 0.4, len(s)) for s in loc.sequences]
+    )
     ov = np.clip(1 - np.abs(pos[:, None] - pos[None, :]) / 2, 0, 1).astype(np.float32)
     ov[rng.random((n, n)) < 0.02] = 0.5  # values on the threshold stay negatives
-    desc = {s.name: rng.normal(size=(len(s), 6)) + (np.arange(len(s)) % 15)[:, None]
-            for s in loc.sequences}
+    desc = {
+        s.name: rng.normal(size=(len(s), 6)) + (np.arange(len(s)) % 15)[:, None]
+        for s in loc.sequences
+    }
     return loc, sp.csr_matrix(ov), desc
 
 
@@ -40,7 +50,8 @@ def test_pickles_round_trip_and_evaluate_identically(tmp_path, rng):
         np.testing.assert_array_equal(ours.timestamps_ns, theirs.timestamps_ns)
         np.testing.assert_allclose(ours.positions_m, theirs.positions_m)
         assert theirs.scan_paths[0] == tmp_path / "data_validation" / ours.name / "LiDAR" / (
-            f"{ours.timestamps_ns[0]}.bin")
+            f"{ours.timestamps_ns[0]}.bin"
+        )
     # The 0/1 matrix marks exactly the > 0.5 entries of database columns.
     dense, got = ov.toarray(), sets.overlap.matrix.toarray()
     for db in db_folders:
@@ -51,15 +62,20 @@ def test_pickles_round_trip_and_evaluate_identically(tmp_path, rng):
     b = evaluate(desc, sets.overlap, sets.location, cfg, pairs=sets.pairs)
     assert len(a.pairs) == 8
     for pa, pb in zip(a.pairs, b.pairs, strict=True):
-        assert (pa.database, pa.query, pa.num_evaluated) == (pb.database, pb.query, pb.num_evaluated)
+        assert (pa.database, pa.query, pa.num_evaluated) == (
+            pb.database,
+            pb.query,
+            pb.num_evaluated,
+        )
         assert pa.recall == pb.recall
     assert a.table == b.table
 
 
 def test_pickle_layout_is_the_benchmarks(tmp_path, rng):
     loc, ov, _ = _case(rng)
-    db_file, q_file = write_benchmark_pickles(loc, ov, ["Town01-Ouster", "Town01-Aeva"],
-                                              ["Town01-Avia"], tmp_path)
+    db_file, q_file = write_benchmark_pickles(
+        loc, ov, ["Town01-Ouster", "Town01-Aeva"], ["Town01-Avia"], tmp_path
+    )
     with open(db_file, "rb") as f:
         db_sets = pickle.load(f)
     with open(q_file, "rb") as f:
@@ -75,8 +91,15 @@ def test_pickle_layout_is_the_benchmarks(tmp_path, rng):
 
 def test_numpy_scalars_from_pandas_rows_are_accepted(tmp_path):
     path = tmp_path / "db.pickle"
-    rows = [{0: {"query": "data_validation/Town01-Ouster/LiDAR/1700000000000000000.bin",
-                 "x": np.float64(1.5), "y": np.float64(-2.0)}}]
+    rows = [
+        {
+            0: {
+                "query": "data_validation/Town01-Ouster/LiDAR/1700000000000000000.bin",
+                "x": np.float64(1.5),
+                "y": np.float64(-2.0),
+            }
+        }
+    ]
     with open(path, "wb") as f:
         pickle.dump(rows, f)
     assert load_pickle(path)[0][0]["x"] == 1.5

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from _evaluation_helpers import make_location
 
+from _evaluation_helpers import make_location
 from helios_lpr.config import EvalConfig
 from helios_lpr.evaluation import evaluate
 from helios_lpr.evaluation.protocol import table_layout
@@ -28,7 +28,8 @@ def _inter_case():
     desc = {
         "Town01-Ouster": np.array([[0.0], [10.0], [20.0], [30.0]]),
         # q0 -> db0 rank 0; q1 (19): 20,10,30,0 -> db3 rank 2; q2 (31): 30,20,10,0 -> db0 rank 3;
-        # q3: best overlap exactly 0.5 (not > 0.5): no true neighbour; q4 (5): tie 0 / 10 -> db1 rank 1.
+        # q3: best overlap exactly 0.5 (not > 0.5): no true neighbour;
+        # q4 (5): tie between 0 and 10 -> db1 at rank 1.
         "Town02-Aeva": np.array([[1.0], [19.0], [31.0], [100.0], [5.0]]),
     }
     ov = {
@@ -58,8 +59,13 @@ def test_ties_are_broken_by_database_index():
     loc, desc, ov = _inter_case()
     # q4 = 5 is equidistant from db0 = 0 and db1 = 10: db0 comes first whatever the backend.
     for retriever_index in ("flat",):
-        result = evaluate(desc, ov, loc, EvalConfig(retrieval_index=retriever_index),
-                          pairs=[("Town01-Ouster", "Town02-Aeva")])
+        result = evaluate(
+            desc,
+            ov,
+            loc,
+            EvalConfig(retrieval_index=retriever_index),
+            pairs=[("Town01-Ouster", "Town02-Aeva")],
+        )
         outcomes = result.pairs[0].outcomes
         assert outcomes.top1_index[4] == 0
         assert outcomes.first_rank[4] == 1
@@ -71,8 +77,9 @@ def test_ties_are_broken_by_database_index():
 
 def test_threshold_is_configurable_for_the_homogeneous_protocol():
     loc, desc, ov = _inter_case()
-    result = evaluate(desc, ov, loc, EvalConfig(positive_overlap=0.8),
-                      pairs=[("Town01-Ouster", "Town02-Aeva")])
+    result = evaluate(
+        desc, ov, loc, EvalConfig(positive_overlap=0.8), pairs=[("Town01-Ouster", "Town02-Aeva")]
+    )
     pair = result.pairs[0]
     assert pair.num_evaluated == 1  # only q0 (0.9) has a neighbour above 0.8
     assert pair.recall == pytest.approx([1.0] * 30)
@@ -108,10 +115,16 @@ def test_intra_pair_applies_warmup_exclusion_and_size_guard():
 
 def test_intra_exclusion_changes_the_answer():
     loc, desc, ov = _intra_case()
-    with_window = evaluate(desc, ov, loc, EvalConfig(intra_min_database=5),
-                           pairs=[("Town01-Ouster", "Town01-Ouster")]).pairs[0]
-    no_window = evaluate(desc, ov, loc, EvalConfig(intra_min_database=5, intra_exclude_s=0.0),
-                         pairs=[("Town01-Ouster", "Town01-Ouster")]).pairs[0]
+    with_window = evaluate(
+        desc, ov, loc, EvalConfig(intra_min_database=5), pairs=[("Town01-Ouster", "Town01-Ouster")]
+    ).pairs[0]
+    no_window = evaluate(
+        desc,
+        ov,
+        loc,
+        EvalConfig(intra_min_database=5, intra_exclude_s=0.0),
+        pairs=[("Town01-Ouster", "Town01-Ouster")],
+    ).pairs[0]
     # Without the window every considered query finds scan i-1 (distance 1) at rank 0.
     assert no_window.recall[0] == pytest.approx(1.0)
     assert with_window.recall[0] == pytest.approx(1 / 3)
@@ -119,8 +132,9 @@ def test_intra_exclusion_changes_the_answer():
 
 def test_intra_size_guard_and_default_minimum():
     loc, desc, ov = _intra_case()
-    stricter = evaluate(desc, ov, loc, EvalConfig(intra_min_database=7),
-                        pairs=[("Town01-Ouster", "Town01-Ouster")]).pairs[0]
+    stricter = evaluate(
+        desc, ov, loc, EvalConfig(intra_min_database=7), pairs=[("Town01-Ouster", "Town01-Ouster")]
+    ).pairs[0]
     assert stricter.outcomes.query_index.min() == 10  # query 9 has only 6 older scans
     assert stricter.num_evaluated == 2
     # The benchmark's minimum of 30 older scans leaves nothing in a 20-scan folder: recall None.
@@ -135,8 +149,9 @@ def test_intra_with_long_folder_matches_per_query_brute_force(rng):
     desc = {"Town01-Aeva": rng.normal(size=(n, 4))}
     dense = (rng.random((n, n)) > 0.97).astype(np.float32)
     cfg = EvalConfig()
-    pair = evaluate(desc, sp.csr_matrix(dense), loc, cfg,
-                    pairs=[("Town01-Aeva", "Town01-Aeva")]).pairs[0]
+    pair = evaluate(
+        desc, sp.csr_matrix(dense), loc, cfg, pairs=[("Town01-Aeva", "Town01-Aeva")]
+    ).pairs[0]
     d = desc["Town01-Aeva"]
     ranks = {}
     for i in range(90, n):  # t = i s; warm-up 90 s, database j < i - 30
@@ -146,8 +161,9 @@ def test_intra_with_long_folder_matches_per_query_brute_force(rng):
         order = np.argsort(((d[:m] - d[i]) ** 2).sum(1), kind="stable")[:30]
         hit = np.flatnonzero(dense[i, order] > 0.5)
         ranks[i] = int(hit[0]) if hit.size else -1
-    got = dict(zip(pair.outcomes.query_index.tolist(), pair.outcomes.first_rank.tolist(),
-                   strict=True))
+    got = dict(
+        zip(pair.outcomes.query_index.tolist(), pair.outcomes.first_rank.tolist(), strict=True)
+    )
     assert pair.num_evaluated == len(ranks)
     assert {i: got[i] for i in ranks} == ranks
 
@@ -164,8 +180,10 @@ def _random_case(loc, rng, dim=8):
     places = [np.arange(len(s)) % 20 + rng.normal(0, 0.5, len(s)) for s in loc.sequences]
     pos = np.concatenate(places)
     dense = np.clip(1 - np.abs(pos[:, None] - pos[None, :]) / 2.5, 0, 1).astype(np.float32)
-    desc = {s.name: p[:, None] + rng.normal(0, 1.0, (len(s), dim))
-            for s, p in zip(loc.sequences, places, strict=True)}
+    desc = {
+        s.name: p[:, None] + rng.normal(0, 1.0, (len(s), dim))
+        for s, p in zip(loc.sequences, places, strict=True)
+    }
     return desc, sp.csr_matrix(dense), n
 
 
@@ -181,8 +199,9 @@ def test_table_cells_are_unweighted_means_over_pairs(rng):
             assert len(pairs) == 6 and all(p.recall is not None for p in pairs)
             expected = np.mean([p.recall for p in pairs], axis=0)
             np.testing.assert_allclose(result.table[db_sensor][width], expected)
-            weighted = np.average([p.recall for p in pairs], axis=0,
-                                  weights=[p.num_evaluated for p in pairs])
+            weighted = np.average(
+                [p.recall for p in pairs], axis=0, weights=[p.num_evaluated for p in pairs]
+            )
             assert not np.allclose(weighted, expected)  # sizes differ: the weighting matters
     out = json.loads(json.dumps(result.to_json()))
     assert set(out) == {"pairs", "table"}
@@ -192,17 +211,28 @@ def test_table_cells_are_unweighted_means_over_pairs(rng):
 
 
 def test_bridge_groups_pair_sessions_one_four_and_two_three(rng):
-    sizes = {f"Bridge{s:02d}-{x}": 35 for s in (1, 2, 3, 4)
-             for x in ("Aeva", "Avia", "Ouster", "Velodyne")}
+    sizes = {
+        f"Bridge{s:02d}-{x}": 35
+        for s in (1, 2, 3, 4)
+        for x in ("Aeva", "Avia", "Ouster", "Velodyne")
+    }
     loc = make_location("Bridge", sizes)
     desc, ov, _ = _random_case(loc, rng)
     result = evaluate(desc, ov, loc, EvalConfig(intra_min_database=5))
     assert set(result.tables) == {"Bridge01", "Bridge02"}
-    assert {p.database for p in result.pairs} == {"Bridge01-Ouster", "Bridge01-Aeva",
-                                                  "Bridge02-Ouster", "Bridge02-Aeva"}
+    assert {p.database for p in result.pairs} == {
+        "Bridge01-Ouster",
+        "Bridge01-Aeva",
+        "Bridge02-Ouster",
+        "Bridge02-Aeva",
+    }
     cell = result.cells["Bridge02"]["Ouster"]["Wide"]
-    assert sorted(q for _, q in cell) == ["Bridge02-Ouster", "Bridge02-Velodyne",
-                                          "Bridge03-Ouster", "Bridge03-Velodyne"]
+    assert sorted(q for _, q in cell) == [
+        "Bridge02-Ouster",
+        "Bridge02-Velodyne",
+        "Bridge03-Ouster",
+        "Bridge03-Velodyne",
+    ]
     expected = np.mean([result.pair(d, q).recall for d, q in cell], axis=0)
     np.testing.assert_allclose(result.tables["Bridge02"]["Ouster"]["Wide"], expected)
     assert "tables" in result.to_json() and "table" not in result.to_json()
@@ -260,8 +290,12 @@ def test_overlap_with_other_folders_is_a_clear_error():
 def test_missing_folder_and_dimension_mismatch_are_clear_errors():
     loc, desc, ov = _inter_case()
     with pytest.raises(ValueError, match="no descriptors for folder 'Town02-Aeva'"):
-        evaluate({"Town01-Ouster": desc["Town01-Ouster"]}, ov, loc,
-                 pairs=[("Town01-Ouster", "Town02-Aeva")])
+        evaluate(
+            {"Town01-Ouster": desc["Town01-Ouster"]},
+            ov,
+            loc,
+            pairs=[("Town01-Ouster", "Town02-Aeva")],
+        )
     wide = dict(desc, **{"Town02-Aeva": np.zeros((5, 3))})
     with pytest.raises(ValueError, match="dimensions differ"):
         evaluate(wide, ov, loc, pairs=[("Town01-Ouster", "Town02-Aeva")])
@@ -277,7 +311,8 @@ def test_dense_overlap_and_custom_retriever_are_accepted():
             idx = np.tile(np.arange(len(db))[::-1], (len(queries), 1))[:, :k]
             return idx, np.zeros(idx.shape, np.float32)
 
-    result = evaluate(desc, ov.toarray(), loc, retriever=Reverse(),
-                      pairs=[("Town01-Ouster", "Town02-Aeva")])
+    result = evaluate(
+        desc, ov.toarray(), loc, retriever=Reverse(), pairs=[("Town01-Ouster", "Town02-Aeva")]
+    )
     # Order 3, 2, 1, 0: q0 -> db0 rank 3, q1 -> db3 rank 0, q2 -> db0 rank 3, q4 -> db1 rank 2.
     np.testing.assert_array_equal(result.pairs[0].outcomes.first_rank, [3, 0, 3, -1, 2])

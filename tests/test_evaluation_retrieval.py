@@ -25,7 +25,11 @@ def test_faiss_flat_equals_brute_force_numpy(rng, n_queries, metric):
     np.testing.assert_allclose(f_dist, b_dist, rtol=1e-5, atol=1e-4)
     # And both equal a plain float64 argsort.
     diff = db[None].astype(np.float64) - queries[:, None].astype(np.float64)
-    full = (diff**2).sum(-1) if metric == "l2" else -(queries.astype(np.float64) @ db.T.astype(np.float64))
+    full = (
+        (diff**2).sum(-1)
+        if metric == "l2"
+        else -(queries.astype(np.float64) @ db.T.astype(np.float64))
+    )
     np.testing.assert_array_equal(np.argsort(full, axis=1, kind="stable")[:, :30], b_idx)
     assert np.all(np.diff(f_dist, axis=1) >= 0)  # sorted, smaller = closer
 
@@ -54,7 +58,9 @@ def test_k_larger_than_database_returns_every_row(rng):
 def test_approximate_indexes_are_close_to_exact(rng, kind):
     centers = rng.standard_normal((50, 32)).astype(np.float32) * 4
     db = (centers[rng.integers(0, 50, 5000)] + rng.standard_normal((5000, 32))).astype(np.float32)
-    queries = (db[rng.integers(0, 5000, 200)] + 0.1 * rng.standard_normal((200, 32))).astype(np.float32)
+    queries = (db[rng.integers(0, 5000, 200)] + 0.1 * rng.standard_normal((200, 32))).astype(
+        np.float32
+    )
     exact = FaissRetriever().search(db, queries, 10)
     approx = FaissRetriever(index=kind).search(db, queries, 10)
     assert approx[0].shape == (200, 10)

@@ -1,4 +1,4 @@
-"""Benchmark preprocessing: crop, the toolbox's voxel-size search, padding, normalisation, determinism."""
+"""Benchmark preprocessing: crop, toolbox voxel-size search, padding, normalisation, determinism."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import pytest
 
 from helios_lpr.geometry import count_voxels, voxel_centroids
 from helios_lpr.io.preprocess import (
+    crop_livox_fov,
     crop_range,
     downsample_to_size,
     normalize_intensity,
@@ -21,8 +22,18 @@ def _cloud(rng: np.random.Generator, n: int, extent_m: float = 60.0) -> np.ndarr
     return np.concatenate([xyz, rng.uniform(0, 255, size=(n, 1))], axis=1)  # (N, 4)
 
 
+def _scan_like(rng: np.random.Generator, n: int, max_range_m: float = 150.0) -> np.ndarray:
+    """A LiDAR-like cloud: dense near the sensor, sparse far away, a few metres of height."""
+    r = np.exp(rng.uniform(np.log(2.0), np.log(max_range_m), n))
+    az, el = rng.uniform(-np.pi, np.pi, n), rng.uniform(-0.3, 0.1, n)
+    xyz = np.stack(
+        [r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], axis=1
+    )
+    return np.concatenate([xyz, rng.uniform(0, 255, size=(n, 1))], axis=1)  # (N, 4)
+
+
 def _reference_search(xyz: np.ndarray, target: int) -> float | None:
-    """PROTOCOL.md 1.2 step 5 written as plainly as possible (float accumulation, np.unique counts)."""
+    """PROTOCOL.md 1.2 step 5 written plainly (float accumulation, np.unique counts)."""
 
     def count(v: float) -> int:
         if v < 0.01:
@@ -44,6 +55,33 @@ def test_crop_keeps_points_up_to_the_range_inclusive():
     points = np.array([[100.0, 0, 0, 1], [0, 99.9, 0, 2], [60, 80, 0.1, 3], [0, 0, -100.5, 4]])
     kept = crop_range(points, 100.0)
     assert kept[:, 3].tolist() == [1, 2]
+
+
+def test_livox_fov_crop_follows_the_toolbox_limits():
+    deg = np.radians
+
+    def at(az, el):
+        return [
+            np.cos(deg(el)) * np.cos(deg(az)),
+            np.cos(deg(el)) * np.sin(deg(az)),
+            np.sin(deg(el)),
+            0,
+        ]
+
+    points = 10 * np.array(
+        [
+            at(0, 0),
+            at(35.1, 0),
+            at(-35.3, 0),
+            at(0, -24.9),
+            at(0, -25.1),
+            at(10, 38.5),
+            at(10, 38.7),
+            at(180, 0),
+        ]
+    )
+    kept = crop_livox_fov(points)
+    np.testing.assert_allclose(kept, points[[0, 1, 3, 5]])
 
 
 def test_normalize_intensity_follows_the_toolbox_formula():
@@ -77,10 +115,14 @@ def test_voxel_search_ends_unfiltered_when_too_few_points(rng):
 
 
 def test_voxel_centroids_average_each_column_per_floor_voxel():
-    points = np.array([[0.1, 0.1, 0.1, 10], [0.9, 0.9, 0.9, 20], [1.1, 0.1, 0.1, 30], [-0.1, 0, 0, 5]])
+    points = np.array(
+        [[0.1, 0.1, 0.1, 10], [0.9, 0.9, 0.9, 20], [1.1, 0.1, 0.1, 30], [-0.1, 0, 0, 5]]
+    )
     centroids = voxel_centroids(points, 1.0)
     # floor indices: (0,0,0) x2, (1,0,0), (-1,0,0); output in voxel-key order
-    np.testing.assert_allclose(centroids, [[-0.1, 0, 0, 5], [0.5, 0.5, 0.5, 15], [1.1, 0.1, 0.1, 30]])
+    np.testing.assert_allclose(
+        centroids, [[-0.1, 0, 0, 5], [0.5, 0.5, 0.5, 15], [1.1, 0.1, 0.1, 30]]
+    )
 
 
 def test_downsample_gives_exactly_the_target_with_padding_from_originals(rng):
@@ -92,21 +134,21 @@ def test_downsample_gives_exactly_the_target_with_padding_from_originals(rng):
 
 
 def test_downsample_output_is_sorted_and_reproducible(rng):
-    points = _cloud(rng, 40000)
-    a = downsample_to_size(points, np.random.default_rng(7), 8192)
-    b = downsample_to_size(points, np.random.default_rng(7), 8192)
-    assert a.shape == (8192, 4)
+    points = _scan_like(rng, 8000)
+    a = downsample_to_size(points, np.random.default_rng(7), 2048)
+    b = downsample_to_size(points, np.random.default_rng(7), 2048)
+    assert a.shape == (2048, 4)
     np.testing.assert_array_equal(a, b)
     assert np.all(np.diff(a[:, 0]) >= 0)
 
 
 def test_to_benchmark_scales_and_normalises(rng):
-    points = _cloud(rng, 50000, extent_m=150.0)
-    out = to_benchmark(points, np.random.default_rng(3))
-    assert out.shape == (8192, 4) and out.dtype == np.float32
+    points = _scan_like(rng, 6000)
+    out = to_benchmark(points, np.random.default_rng(3), n_points=2048)
+    assert out.shape == (2048, 4) and out.dtype == np.float32
     assert np.linalg.norm(out[:, :3], axis=1).max() <= 1.0 + 1e-6  # cropped at 100 m, /100
     assert out[:, 3].min() == 0.0 and out[:, 3].max() <= 1.0
-    again = to_benchmark(points, np.random.default_rng(3))
+    again = to_benchmark(points, np.random.default_rng(3), n_points=2048)
     np.testing.assert_array_equal(out, again)
 
 

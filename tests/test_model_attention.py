@@ -1,4 +1,5 @@
-"""Local spherical window attention: naive-reference equality, invariances, edge cases (NETWORK.md 3, 13)."""
+"""Local spherical window attention: naive-reference equality, invariances, edge cases (NETWORK.md
+3, 13)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from helios_lpr.model import attention
 from helios_lpr.model.attention import LocalSphericalAttention
 from helios_lpr.model.sparse import SparseTensor
 from helios_lpr.model.windows import spherical_coords
@@ -55,7 +57,7 @@ def randomize_tables(module: torch.nn.Module, seed: int = 1) -> None:
                 p.copy_(torch.randn(p.shape, generator=g) * 0.5)
 
 
-# --- naive reference: per window, per query, straight from NETWORK.md 3 ------------------------------------
+# --- naive reference: per window, per query, straight from NETWORK.md 3 ---------------------------
 
 
 def _radial_row(dr: float, a: float = 0.0125) -> int:
@@ -71,7 +73,7 @@ def _quant(p: float, w: float) -> int:
 
 
 def _naive_branch(q, k, v, windows_of, positions, sizes, radial, tables):
-    """q, k, v (N, h, d) float64 arrays; windows_of: token -> window key; positions (N, 3) floats."""
+    """q, k, v (N, h, d) float64 arrays; windows_of: token -> window key; positions (N, 3)."""
     members = defaultdict(list)
     for i, key in enumerate(windows_of):
         members[key].append(i)
@@ -88,7 +90,11 @@ def _naive_branch(q, k, v, windows_of, positions, sizes, radial, tables):
                         if a == 2 and radial:
                             row = _radial_row(positions[i][2] - positions[j][2])
                         else:
-                            row = _quant(positions[i][a], sizes[a]) - _quant(positions[j][a], sizes[a]) + 23
+                            row = (
+                                _quant(positions[i][a], sizes[a])
+                                - _quant(positions[j][a], sizes[a])
+                                + 23
+                            )
                         s = s + (q[i] * tq[row, a]).sum(-1) + (k[j] * tk[row, a]).sum(-1)
                         if tv is not None:
                             value = value + tv[row, a]
@@ -102,14 +108,21 @@ def _naive_branch(q, k, v, windows_of, positions, sizes, radial, tables):
 def naive_attention(module: LocalSphericalAttention, x: SparseTensor) -> torch.Tensor:
     d, hc = module.head_dim, module.cubic_heads
     w_qkv = module.qkv.weight.detach().double()
-    qkv = (x.feats.double() @ w_qkv.T + module.qkv.bias.detach().double()).reshape(len(x.feats), 3, -1, d).numpy()
+    qkv = (
+        (x.feats.double() @ w_qkv.T + module.qkv.bias.detach().double())
+        .reshape(len(x.feats), 3, -1, d)
+        .numpy()
+    )
     q, k, v = qkv[:, 0] * d**-0.5, qkv[:, 1], qkv[:, 2]
     coords = x.coords.tolist()
 
     def tables(rpe):
         if rpe is None:
             return None
-        return tuple(None if t is None else t.detach().double().numpy() for t in (rpe.query, rpe.key, rpe.value))
+        return tuple(
+            None if t is None else t.detach().double().numpy()
+            for t in (rpe.query, rpe.key, rpe.value)
+        )
 
     outputs = []
     if hc:
@@ -117,16 +130,28 @@ def naive_attention(module: LocalSphericalAttention, x: SparseTensor) -> torch.T
         keys = [(c[0], *(math.floor(p / w) for p in c[1:])) for c in coords]
         positions = [[float(p) for p in c[1:]] for c in coords]
         outputs.append(
-            _naive_branch(q[:, :hc], k[:, :hc], v[:, :hc], keys, positions, (w, w, w), False,
-                          tables(module.cubic_rpe))
+            _naive_branch(
+                q[:, :hc],
+                k[:, :hc],
+                v[:, :hc],
+                keys,
+                positions,
+                (w, w, w),
+                False,
+                tables(module.cubic_rpe),
+            )
         )
     sw = module.spherical_windows
     sph = spherical_coords(x.coords[:, 1:]).tolist()
     sizes = (sw.theta_deg, sw.beta_deg, sw.r)
-    keys = [(c[0], *(math.floor(p / s) for p, s in zip(t, sizes, strict=True))) for c, t in zip(coords, sph,
-                                                                                                strict=True)]
+    keys = [
+        (c[0], *(math.floor(p / s) for p, s in zip(t, sizes, strict=True)))
+        for c, t in zip(coords, sph, strict=True)
+    ]
     outputs.append(
-        _naive_branch(q[:, hc:], k[:, hc:], v[:, hc:], keys, sph, sizes, True, tables(module.spherical_rpe))
+        _naive_branch(
+            q[:, hc:], k[:, hc:], v[:, hc:], keys, sph, sizes, True, tables(module.spherical_rpe)
+        )
     )
     out = torch.from_numpy(np.concatenate(outputs, axis=1).reshape(len(x.feats), -1))
     return out @ module.proj.weight.detach().double().T + module.proj.bias.detach().double()
@@ -148,10 +173,28 @@ CONFIGS = [
 ]
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items()) or "default")
-def test_window_attention_equals_naive_reference(config, rng):
+CASES = [(config, "pairs") for config in CONFIGS] + [
+    (dict(), "projected"),
+    (dict(value_position=False), "projected"),
+    (dict(bucketing="global"), "projected"),
+]
+
+
+def _case_id(case) -> str:
+    config, path = case
+    return ",".join(f"{k}={v}" for k, v in config.items()) + f"[{path}]"
+
+
+@pytest.mark.parametrize("case", CASES, ids=[_case_id(c) for c in CASES])
+def test_window_attention_equals_naive_reference(case, rng, monkeypatch):
+    """Both RPE paths: pair gathers (small windows) and table projections (large windows)."""
+    config, path = case
+    threshold = 1 if path == "projected" else 1 << 20
+    monkeypatch.setattr(attention, "DIRECT_RPE_MAX_WINDOW", threshold)
     torch.manual_seed(0)
-    coords = torch.cat([dense_cluster_coords(rng, 1, 0), voxel_coords(lidar_like_points(rng, 500), 2, 1)])
+    coords = torch.cat(
+        [dense_cluster_coords(rng, 1, 0), voxel_coords(lidar_like_points(rng, 500), 2, 1)]
+    )
     x = sparse(coords, 48, 2)  # 3 heads: 1 cubic + 2 spherical
     module = LocalSphericalAttention(48, level=1, **config)
     randomize_tables(module)
@@ -164,7 +207,9 @@ def test_window_attention_equals_naive_reference(config, rng):
 
 def test_output_permutes_with_the_tokens(rng):
     torch.manual_seed(0)
-    coords = torch.cat([dense_cluster_coords(rng, 1, 0), voxel_coords(lidar_like_points(rng, 2000), 2, 1)])
+    coords = torch.cat(
+        [dense_cluster_coords(rng, 1, 0), voxel_coords(lidar_like_points(rng, 2000), 2, 1)]
+    )
     x = sparse(coords, 64, 2)
     module = LocalSphericalAttention(64, level=0)
     randomize_tables(module)
@@ -174,7 +219,8 @@ def test_output_permutes_with_the_tokens(rng):
 
 
 def test_scan_output_is_the_same_alone_or_in_a_batch(rng):
-    """Fixed window origin: a narrow-FOV scan gets the same windows with or without a wide one beside it."""
+    """Fixed window origin: a narrow-FOV scan gets the same windows with or without a wide one
+    beside it."""
     torch.manual_seed(0)
     narrow = voxel_coords(lidar_like_points(rng, 3000, fov_deg=70.0), 2, 0)
     wide = voxel_coords(lidar_like_points(rng, 3000) - [40.0, 35.0, 3.0], 2, 0)
@@ -188,11 +234,13 @@ def test_scan_output_is_the_same_alone_or_in_a_batch(rng):
         2,
         2,
     )
-    out = module(batched)[len(wide):]
+    out = module(batched)[len(wide) :]
     torch.testing.assert_close(out, module(alone), atol=1e-6, rtol=1e-6)
 
 
-@pytest.mark.parametrize("config", [dict(), dict(value_position=False), dict(relative_position=False)])
+@pytest.mark.parametrize(
+    "config", [dict(), dict(value_position=False), dict(relative_position=False)]
+)
 def test_one_token_scan_and_singleton_windows_are_finite_with_gradients(config):
     coords = torch.tensor([[0, 16, -32, 0], [1, 48, 16, -16], [1, -64, 0, 16]])
     feats = torch.randn(3, 32, requires_grad=True)
@@ -203,7 +251,7 @@ def test_one_token_scan_and_singleton_windows_are_finite_with_gradients(config):
     assert torch.isfinite(feats.grad).all() and feats.grad.abs().sum() > 0
     for name, p in module.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
-    # one token per window: softmax over one key is 1, the output is v plus the zero-offset value encoding
+    # one token per window: softmax over one key is 1, the output is v + the zero-offset value rows
     if module.spherical_rpe is not None and module.spherical_rpe.value is not None:
         with torch.no_grad():
             v = module.qkv(feats)[:, 64:].reshape(3, 2, 16)
@@ -227,7 +275,9 @@ def test_plans_are_cached_per_level_and_rebuilt_for_new_coordinates(rng):
     assert len(cached) == 2  # one cubic and one spherical plan
     second(x.replace_feats(x.feats * 2))  # same coords, same cache: reused
     assert all(x.cache[key] is plan for key, plan in cached.items())
-    other = SparseTensor(x.coords.clone(), x.feats, 4, 1, x.cache)  # a stale cache with other coords
+    other = SparseTensor(
+        x.coords.clone(), x.feats, 4, 1, x.cache
+    )  # a stale cache with other coords
     first(other)
     assert all(other.cache[key] is not plan for key, plan in cached.items())
 
@@ -252,7 +302,7 @@ def test_window_sizes_follow_the_level_and_mode():
 
 
 def test_cubic_windows_hold_one_voxel_from_stride_4_unless_scaled(rng):
-    """NETWORK.md bug 5: a 4-unit cube at stride >= 4 holds one voxel; scaled windows hold several."""
+    """NETWORK.md bug 5: a 4-unit cube at stride >= 4 holds one voxel; scaled windows hold more."""
     x = sparse(voxel_coords(lidar_like_points(rng, 4000), 8), 64, 8)
     cubic, _ = LocalSphericalAttention(64, 2).plans(x)
     assert int(cubic.window_sizes.max()) == 1

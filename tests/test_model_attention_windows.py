@@ -1,4 +1,4 @@
-"""Window keys, spherical coordinates, RPE indices and window plans (NETWORK.md 3.2-3.5, 10, 11.2)."""
+"""Window keys, spherical coordinates, RPE indices, window plans (NETWORK.md 3.2-3.5, 10, 11.2)."""
 
 from __future__ import annotations
 
@@ -34,13 +34,14 @@ def test_spherical_coords_follow_the_formulas(rng):
 
 def test_theta_seam_point_lands_in_bin_zero():
     """y = 0, x < 0 gives atan2 = +180 deg, theta = 360 before the wrap (NETWORK.md bug 4)."""
-    xyz = torch.tensor([[-5, 0, 0], [-5, -1, 0], [-5, 1, 0], [5, 0, 0], [0, 0, 7]])
+    xyz = torch.tensor([[-5, 0, 0], [-50, -1, 0], [-50, 1, 0], [5, 0, 0], [0, 0, 7]])
     sph = spherical_coords(xyz)
     assert sph[0, 0] == 0.0
-    assert sph[1, 0] == pytest.approx(360.0 - math.degrees(math.atan2(1, 5)))  # just below the seam
+    assert sph[1, 0] == pytest.approx(math.degrees(math.atan2(1, 50)))  # just past the seam
+    assert sph[2, 0] == pytest.approx(360.0 - math.degrees(math.atan2(1, 50)))  # just before it
     assert sph[3, 0] == 180.0 and sph[4, 1] == 0.0  # +x is theta 180; +z is beta 0
     windows = window_indices(sph, (1.8, 1.8, 10.0))
-    assert windows[0, 0] == 0 and windows[1, 0] == 199  # 360 / 1.8 = 200 theta windows: 0 .. 199
+    assert windows[0, 0] == 0 and windows[2, 0] == 199  # 360 / 1.8 = 200 theta windows: 0 .. 199
     assert rpe_quant(sph[:1, :2], (1.8, 1.8))[0, 0] == 0
 
 
@@ -58,7 +59,9 @@ def _radial_row_by_search(dr: float, a: float = 0.0125) -> int:
 
 
 def test_radial_rpe_rows_equal_the_octave_definition(rng):
-    dr = np.concatenate([rng.uniform(-250, 250, 2000), rng.uniform(-0.1, 0.1, 500), [0.0125, 0.025, -0.0375]])
+    dr = np.concatenate(
+        [rng.uniform(-250, 250, 2000), rng.uniform(-0.1, 0.1, 500), [0.0125, 0.025, -0.0375]]
+    )
     rows = radial_rpe_index(torch.from_numpy(dr)).tolist()
     assert rows == [_radial_row_by_search(float(d)) for d in dr]
     assert min(rows) >= 0 and max(rows) <= 47
@@ -88,13 +91,19 @@ def test_plan_buckets_cover_every_token_once_with_power_of_two_capacity(rng):
     for bucket in plan.buckets:
         capacity = bucket.tokens.shape[1]
         filled = bucket.valid.sum(1)
-        assert capacity & (capacity - 1) == 0 and (filled > capacity // 2).all() and (filled <= capacity).all()
+        assert (
+            capacity & (capacity - 1) == 0
+            and (filled > capacity // 2).all()
+            and (filled <= capacity).all()
+        )
         window_keys = key[bucket.tokens]  # padded slots repeat a token of the same window
         assert (window_keys == window_keys[:, :1]).all()
         assert bucket.valid[:, 0].all()  # every window has a real key
-    assert torch.equal(seen[plan.scatter], torch.arange(700))
+    assert torch.equal(plan.tokens[plan.gather_back], torch.arange(700))
     glob = group_windows(key, coords, "global")
-    assert len(glob.buckets) == 1 and glob.buckets[0].tokens.shape[1] == int(plan.window_sizes.max())
+    assert len(glob.buckets) == 1 and glob.buckets[0].tokens.shape[1] == int(
+        plan.window_sizes.max()
+    )
 
 
 def _partition(plan, first: int = 0) -> set[frozenset[int]]:
@@ -109,11 +118,12 @@ def _partition(plan, first: int = 0) -> set[frozenset[int]]:
 
 
 def test_spherical_windows_of_a_scan_do_not_depend_on_other_scans(rng):
-    """Fixed origin (bug 3): the same partition of scan a, alone or after a scan b with other extents."""
-    a = torch.from_numpy(rng.integers(-60, 60, size=(300, 3)) * 2)
+    """Fixed origin (bug 3): the same partition of scan a, alone or after a scan b with other
+    extents."""
+    a = torch.from_numpy(rng.integers(-15, 15, size=(300, 3)) * 2)
     b = torch.from_numpy(rng.integers(-90, -20, size=(300, 3)) * 2)
     zeros, ones = torch.zeros(300, 1, dtype=torch.int64), torch.ones(300, 1, dtype=torch.int64)
-    windows = SphericalWindows(2.7, 2.7, 10.0)
+    windows = SphericalWindows(6.075, 6.075, 10.0)
     alone = windows.plan(torch.cat([zeros, a], 1), "pow2")
     batched = windows.plan(torch.cat([torch.cat([zeros, b], 1), torch.cat([ones, a], 1)]), "pow2")
     assert _partition(batched, first=300) == _partition(alone)

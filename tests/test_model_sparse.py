@@ -108,11 +108,13 @@ def test_parent_of_negative_coordinate_uses_floor():
     assert dmap.child_offset.tolist() == [4 + 2 + 0, 0 + 0 + 1]
 
 
-def test_transposed_conv_equals_dense_conv_transpose3d_on_existing_voxels():
+@pytest.mark.parametrize("algorithm", ["gemm", "grouped", "auto", "naive"])
+def test_transposed_conv_equals_dense_conv_transpose3d_on_existing_voxels(algorithm):
     gen = torch.Generator().manual_seed(3)
     fine = _random_sparse(gen, n=140, channels=4)
     coarse = SparseConv(4, 3, 2, 2).double()(fine)
     tconv = SparseConvTranspose(3, 5).double()
+    tconv.algorithm = algorithm
     out = tconv(coarse, fine)
     assert torch.equal(out.coords, fine.coords) and out.stride == 1
     w = tconv.weight.detach().permute(1, 2, 0).reshape(3, 5, 2, 2, 2)  # (C_in, C_out, 2, 2, 2)
@@ -213,3 +215,31 @@ def test_quantize_batches_scans_in_order_and_rejects_empty_scans():
     assert x.batch_size == 2
     with pytest.raises(ValueError, match="scan 1: no non-zero points"):
         quantize([one, torch.zeros(5, 3)])
+
+
+def test_dense_grid_and_sorted_search_give_the_same_kernel_map(monkeypatch):
+    import helios_lpr.model.sparse as sparse
+
+    gen = torch.Generator().manual_seed(9)
+    for stride in (1, 2):
+        x = _random_sparse(gen, n=100 // stride, channels=1, batch_size=3, stride=stride)
+        dense = submanifold_map(x, 5).clone()
+        monkeypatch.setattr(sparse, "_DENSE_GRID_MAX_CELLS", 0)
+        x.cache.clear()
+        torch.testing.assert_close(submanifold_map(x, 5), dense, rtol=0, atol=0)
+        monkeypatch.undo()
+
+
+def test_transposed_conv_onto_a_tensor_not_made_by_its_down_conv():
+    # Coarse voxels given independently (a superset of the parents, in another order): looked up by key.
+    fine = SparseTensor(torch.tensor([[0, 1, 0, 0], [0, 3, 2, 0]]), torch.zeros(2, 1), 1, 1)
+    coarse = SparseTensor(torch.tensor([[0, 2, 2, 0], [0, 4, 4, 4], [0, 0, 0, 0]]),
+                          torch.tensor([[1.0], [5.0], [2.0]]), 2, 1)
+    tconv = SparseConvTranspose(1, 1)
+    with torch.no_grad():
+        tconv.weight.copy_(torch.arange(8.0).view(8, 1, 1))
+    out = tconv(coarse, fine)
+    # (1, 0, 0) is offset 4 of parent (0, 0, 0) (feature 2); (3, 2, 0) is offset 4 of (2, 2, 0) (feature 1).
+    assert out.feats[:, 0].tolist() == [8.0, 4.0]
+    with pytest.raises(ValueError, match="no parent"):
+        tconv(SparseTensor(coarse.coords[1:2], coarse.feats[1:2], 2, 1), fine)

@@ -1,4 +1,5 @@
-"""The overlap matrix of a location: global order, entries = the pairwise function, gate, shards, errors."""
+"""The overlap matrix of a location: global order, entries = the pairwise function, gate, shards,
+errors."""
 
 from __future__ import annotations
 
@@ -16,10 +17,10 @@ from helios_lpr.types import Location
 
 @pytest.fixture(scope="module")
 def town(tmp_path_factory):
-    """2 sessions x 4 sensors x 5 positions 5 m apart: 40 scans of one place (plus another place)."""
+    """2 sessions x 4 sensors x 4 positions 70 m apart: 32 scans of Town (plus a Bridge place)."""
     root = tmp_path_factory.mktemp("split")
     rng = np.random.default_rng(7)
-    write_synthetic_place(root, "Town", 5, rng, sessions=2)
+    write_synthetic_place(root, "Town", 4, rng, sessions=2, spacing_m=70.0)
     write_synthetic_place(root, "Bridge", 2, rng, sensors=("Ouster",))
     return root
 
@@ -46,15 +47,17 @@ def world_clouds(location: Location) -> list[np.ndarray]:
 def test_rows_follow_the_global_order(location, full):
     assert full.names == location.names == sorted(location.names)
     assert full.names[0] == "Town01-Aeva" and "Bridge01-Ouster" not in full.names
-    assert full.counts == [5] * 8
-    assert full.matrix.shape == (40, 40) and full.matrix.dtype == np.float32
+    assert full.counts == [4] * 8
+    assert full.matrix.shape == (32, 32) and full.matrix.dtype == np.float32
 
 
 def test_every_entry_equals_the_pairwise_function(location, full):
     clouds = world_clouds(location)
     dense = full.matrix.toarray()
-    expected = np.array([[overlap(a, b) for b in clouds] for a in clouds], dtype=np.float32)
-    np.fill_diagonal(expected, 1.0)
+    expected = np.eye(len(clouds), dtype=np.float32)
+    for i, a in enumerate(clouds):
+        for j in range(i + 1, len(clouds)):
+            expected[i, j] = expected[j, i] = overlap(a, clouds[j])  # symmetric: tested below
     np.testing.assert_array_equal(dense, expected)
     # The scene has all three classes, so the comparison is not vacuous.
     assert (dense > 0.5).any() and ((dense > 0) & (dense <= 0.5)).any() and (dense == 0).any()
@@ -63,14 +66,14 @@ def test_every_entry_equals_the_pairwise_function(location, full):
 def test_matrix_is_symmetric_with_unit_diagonal(full):
     dense = full.matrix.toarray()
     np.testing.assert_array_equal(dense, dense.T)
-    np.testing.assert_array_equal(np.diag(dense), np.ones(40, dtype=np.float32))
+    np.testing.assert_array_equal(np.diag(dense), np.ones(32, dtype=np.float32))
     assert np.all(full.matrix.data > 0)  # zeros are not stored
 
 
 def test_pairs_beyond_the_gate_are_zero(location, full):
-    gated = overlap_matrix(location, gate_m=7.0, workers=1, progress=False)
+    gated = overlap_matrix(location, gate_m=60.0, workers=1, progress=False)
     xy = world_poses(location)[:, :2, 3]
-    far = np.linalg.norm(xy[:, None] - xy[None], axis=2) > 7.0
+    far = np.linalg.norm(xy[:, None] - xy[None], axis=2) > 60.0
     dense, ref = gated.matrix.toarray(), full.matrix.toarray()
     assert far.any() and (ref[far] > 0).any()
     assert np.all(dense[far] == 0)
@@ -85,7 +88,7 @@ def test_threads_and_chunks_do_not_change_the_result(location, full):
 def test_row_shards_merge_into_the_full_matrix(location, full):
     shards = [overlap_matrix(location, shard=(i, 3), workers=1, progress=False) for i in range(3)]
     for i, s in enumerate(shards):
-        lo, hi = shard_rows(40, (i, 3))
+        lo, hi = shard_rows(32, (i, 3))
         assert list(s.rows()) == list(range(lo, hi))
         rows = np.flatnonzero(np.diff(s.matrix.indptr))
         assert rows.min() == lo and rows.max() == hi - 1
@@ -115,7 +118,7 @@ def test_missing_poses_name_the_folder(location):
 def test_pose_count_mismatch_names_the_folder(location):
     seqs = list(location.sequences)
     seqs[5] = dataclasses.replace(seqs[5], poses=seqs[5].poses[:-1])
-    with pytest.raises(ValueError, match="Town02-Avia.*4 poses for 5 scans"):
+    with pytest.raises(ValueError, match="Town02-Avia.*3 poses for 4 scans"):
         overlap_matrix(Location("Town", seqs), progress=False)
 
 

@@ -1,4 +1,5 @@
-"""Eq. 3 on hand-made clouds with known values, and its invariants (self = 1, symmetry, cap, strict tau)."""
+"""Eq. 3 on hand-made clouds with known values, and its invariants (self = 1, symmetry, cap, strict
+tau)."""
 
 from __future__ import annotations
 
@@ -56,7 +57,7 @@ def test_half_of_the_voxels_shared_gives_one_half():
 
 
 def test_the_larger_direction_wins():
-    # A: 5 voxels, 2 of them within tau of B's single voxel -> m(A->B) = 2, m(B->A) = 1, N1 + N2 = 6.
+    # A: 5 voxels, 2 within tau of B's single voxel -> m(A->B) = 2, m(B->A) = 1, N1 + N2 = 6.
     a = pts((2, 2, 2), (6, 2, 2), (50, 2, 2), (70, 2, 2), (90, 2, 2))
     b = pts((4.5, 2.5, 2))
     assert overlap(a, b) == pytest.approx(max(2 * 2 / 6, 2 * 1 / 6))

@@ -56,9 +56,11 @@ class MiningConfig(Section):
         if not 0 <= self.negative_overlap < self.positive_overlap <= 1:
             raise ValueError("mining: need 0 <= negative_overlap < positive_overlap <= 1")
         if not 0 < self.positive_distance_m < self.negative_distance_m:
-            raise ValueError("mining.positive_distance_m must be > 0 and < mining.negative_distance_m")
+            raise ValueError("mining: need 0 < positive_distance_m < negative_distance_m")
         if not self.negative_overlap < self.distance_band_overlap <= self.positive_overlap:
-            raise ValueError("mining.distance_band_overlap must lie in (negative_overlap, positive_overlap]")
+            raise ValueError(
+                "mining.distance_band_overlap must lie in (negative_overlap, positive_overlap]"
+            )
         return self
 
 

@@ -9,11 +9,13 @@ degrees.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def quat_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
     """(..., 4) scalar-last quaternions (need not be unit) -> (..., 3, 3) rotation matrices."""
+    # scipy.spatial costs ~0.5 s to import: load it on first use, not with the package
+    from scipy.spatial.transform import Rotation
+
     quat = np.asarray(quat_xyzw, dtype=np.float64)
     flat = quat.reshape(-1, 4)  # (M, 4)
     if not np.all(np.isfinite(flat)) or np.any(np.linalg.norm(flat, axis=1) == 0):
@@ -23,6 +25,8 @@ def quat_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
 
 def matrix_to_quat(rotation: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (qx, qy, qz, qw) with qw >= 0."""
+    from scipy.spatial.transform import Rotation
+
     rot = np.asarray(rotation, dtype=np.float64)
     quat = Rotation.from_matrix(rot.reshape(-1, 3, 3)).as_quat()  # (M, 4)
     quat[quat[:, 3] < 0] *= -1.0  # one canonical sign, so round trips compare equal
@@ -61,7 +65,7 @@ def pose_from_rows(rows_3x4: np.ndarray) -> np.ndarray:
 def make_pose(
     rotation: np.ndarray | None = None, translation: np.ndarray | None = None
 ) -> np.ndarray:
-    """4x4 pose from a 3x3 rotation (default identity) and a translation in metres (default zero)."""
+    """4x4 pose from a 3x3 rotation (default identity) and a translation in metres (default 0)."""
     pose = np.eye(4)
     if rotation is not None:
         pose[:3, :3] = rotation
@@ -125,7 +129,7 @@ def spherical_to_cartesian(range_az_el: np.ndarray) -> np.ndarray:
 
 
 def voxel_indices(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
-    """(N, 3) points -> (N, 3) int64 voxel indices ``floor(p / voxel_m)`` (the toolbox's voxel filter)."""
+    """(N, 3) points -> (N, 3) int64 voxel indices ``floor(p / voxel_m)`` (toolbox voxel filter)."""
     if not voxel_m > 0:
         raise ValueError(f"voxel size must be > 0, got {voxel_m}")
     return np.floor(np.asarray(xyz, dtype=np.float64) / voxel_m).astype(np.int64)

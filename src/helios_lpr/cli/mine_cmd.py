@@ -1,4 +1,4 @@
-"""`helios mine`: training tuples (positives, semi-positives, negatives) from overlaps or distances."""
+"""`helios mine`: training tuples (positives, semi-positives, negatives) from overlaps."""
 
 from __future__ import annotations
 
@@ -35,12 +35,14 @@ def mine_cmd(
         [], "--set", help="Override, e.g. --set mining.positive_overlap=0.6"
     ),
 ) -> None:
-    """Mine training tuples of a split.
+    """Mine the training tuples of a split (one overlap matrix per place).
 
-    Overlap-based (default): positive ov > 0.5, semi-positive 0 < ov <= 0.5, negative 0, self excluded.
-    Distance-based (--distance): positive within d-pos, negative beyond d-neg, the band in between is stored
-    as semi-positive with a fixed overlap (mining.distance_band_overlap). Places are concatenated; pairs of
-    different places are negatives.
+    Overlap-based (default): positive ov > 0.5, semi-positive 0 < ov <= 0.5, negative 0 (not self).
+
+    Distance-based (--distance): positive within --d-pos, negative beyond --d-neg; the band between
+    is stored as semi-positive with overlap mining.distance_band_overlap (0.25).
+
+    Places are concatenated; pairs of different places are negatives.
 
     Examples:\n
       helios mine data/train --out data/train/tuples.npz\n

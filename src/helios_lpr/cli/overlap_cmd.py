@@ -1,4 +1,5 @@
-"""`helios overlap`: the overlap matrix (Eq. 3) of one location, its shards, text export and a row plot."""
+"""`helios overlap`: the overlap matrix (Eq. 3) of one location, its shards, text export and a row
+plot."""
 
 from __future__ import annotations
 
@@ -44,18 +45,20 @@ def overlap_cmd(
     config: Path | None = typer.Option(None, "--config", help="YAML config (section `overlap`)."),
     set_: list[str] = typer.Option([], "--set", help="Override, e.g. --set overlap.voxel_m=2"),
 ) -> None:
-    """Compute the overlap matrix of one place in the benchmark's global order.
+    """Compute the overlap matrix (Eq. 3) of one place in the benchmark's global order.
 
-    Rows = queries, columns = database, folders sorted by name, then trajectory.csv rows; pairs farther
-    apart than the gate are 0. Scans are moved to the world frame with each folder's poses.csv.
+    Rows = queries, columns = database: folders sorted by name, then trajectory.csv rows.
+
+    Pairs farther apart than the gate (2-D, 200 m) are 0; scans are moved to the world frame with
+    each folder's poses.csv. Shards (--shard i/n, 0 <= i < n) can run on different machines.
 
     Examples:\n
       helios overlap data/train --place Town --out data/train/overlap_Town.npz\n
-      helios overlap data/test --place Town --shard 0/4 --out town_0.npz   (one of 4 machines)\n
-      helios overlap data/test --place Town --merge town_0.npz --merge town_1.npz --merge town_2.npz
-      --merge town_3.npz --out overlap_Town.npz\n
-      helios overlap data/test --place Town --input overlap_Town.npz --out overlap_matrix_Town.txt\n
-      helios overlap data/test --place Town --input overlap_Town.npz --plot-row 120 --plot row120.png
+      helios overlap data/test --place Town --shard 0/2 --out town_0.npz\n
+      helios overlap data/test --place Town --shard 1/2 --out town_1.npz\n
+      helios overlap data/test --place Town --merge town_0.npz --merge town_1.npz --out T.npz\n
+      helios overlap data/test --place Town --input T.npz --out overlap_matrix_Town.txt\n
+      helios overlap data/test --place Town --input T.npz --plot-row 120 --plot row120.png
     """
     from helios_lpr.config import load_config
     from helios_lpr.io import load_location
@@ -97,9 +100,9 @@ def overlap_cmd(
         if out is not None:
             save_overlap(out, om)
         if plot_row is not None:
-            from helios_lpr.overlap.plot import plot_row as draw
-
             import numpy as np
+
+            from helios_lpr.overlap.plot import plot_row as draw
 
             xy = np.concatenate([s.positions_m for s in location.sequences])
             draw(om, xy, plot_row, plot)
@@ -108,7 +111,8 @@ def overlap_cmd(
     n = len(om)
     off = om.matrix.nnz - len(om.rows())
     typer.echo(
-        f"{place}: {n} scans in {len(om.names)} folders, rows {om.rows().start}..{om.rows().stop - 1}"
+        f"{place}: {n} scans in {len(om.names)} folders, "
+        f"rows {om.rows().start}..{om.rows().stop - 1}"
         f" (shard {om.shard[0]}/{om.shard[1]}), {off} non-zero off-diagonal entries, "
         f"{int((om.matrix.data > 0.5).sum()) - len(om.rows())} > 0.5, {seconds:.1f} s"
     )

@@ -1,4 +1,4 @@
-"""Evaluation under the HeLiPR benchmark protocol: retrieval (faiss), Recall@N / PR, Table I, report.
+"""Evaluation under the HeLiPR benchmark protocol: faiss retrieval, Recall@N / PR, Table I, report.
 
 ``evaluate`` and ``write_report`` load their modules on first use (nothing heavy at import time).
 """

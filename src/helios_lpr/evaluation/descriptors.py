@@ -1,7 +1,7 @@
 """Descriptors of a location's folders from a model checkpoint or a handcrafted method.
 
-`evaluate` takes arrays; these helpers are the one small step that produces them (scans are read with
-``helios_lpr.io.load_scan(path, "benchmark")``, i.e. metres in the sensor frame).
+`evaluate` takes arrays; these helpers are the one small step that produces them (scans are read
+with ``helios_lpr.io.load_scan(path, "benchmark")``, i.e. metres in the sensor frame).
 """
 
 from __future__ import annotations
@@ -41,10 +41,15 @@ def method_retriever(method: Any) -> Any | None:
     return method if callable(getattr(method, "search", None)) else None
 
 
-def describe_location(location: Location, describe: DescribeBatch, folders: Iterable[str] | None = None,
-                      batch_size: int = 32, progress: bool = False,
-                      loader: Callable[[Path], np.ndarray] | None = None) -> dict[str, np.ndarray]:
-    """folder -> (N, D) float32 descriptors in trajectory.csv row order, for ``folders`` (default all)."""
+def describe_location(
+    location: Location,
+    describe: DescribeBatch,
+    folders: Iterable[str] | None = None,
+    batch_size: int = 32,
+    progress: bool = False,
+    loader: Callable[[Path], np.ndarray] | None = None,
+) -> dict[str, np.ndarray]:
+    """folder -> (N, D) float32 descriptors in trajectory.csv row order (default: all folders)."""
     from tqdm import tqdm
 
     if loader is None:
@@ -64,8 +69,10 @@ def describe_location(location: Location, describe: DescribeBatch, folders: Iter
                 paths = seq.scan_paths[start : start + batch_size]
                 chunk = np.asarray(describe([loader(p) for p in paths]), dtype=np.float32)
                 if chunk.ndim != 2 or len(chunk) != len(paths):
-                    raise ValueError(f"{name}: describe returned shape {chunk.shape} for "
-                                     f"{len(paths)} scans (expected ({len(paths)}, D))")
+                    raise ValueError(
+                        f"{name}: describe returned shape {chunk.shape} for "
+                        f"{len(paths)} scans (expected ({len(paths)}, D))"
+                    )
                 chunks.append(chunk)
                 bar.update(len(paths))
             out[name] = np.concatenate(chunks) if chunks else np.zeros((0, 0), np.float32)
@@ -79,7 +86,9 @@ def load_descriptors(path: str | Path) -> dict[str, np.ndarray]:
         with np.load(path, allow_pickle=False) as f:
             return {k: np.asarray(f[k]) for k in f.files}
     except (OSError, ValueError, EOFError) as exc:
-        raise ValueError(f"{path}: cannot read descriptors (.npz of folder -> (N, D)): {exc}") from exc
+        raise ValueError(
+            f"{path}: cannot read descriptors (.npz of folder -> (N, D)): {exc}"
+        ) from exc
 
 
 def save_descriptors(path: str | Path, descriptors: dict[str, np.ndarray]) -> Path:

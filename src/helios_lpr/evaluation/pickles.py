@@ -1,15 +1,16 @@
-"""The benchmark's ``helipr_validation_db.pickle`` / ``helipr_validation_query.pickle`` (PROTOCOL.md 1.5).
+"""The benchmark's ``helipr_validation_db.pickle`` / ``helipr_validation_query.pickle`` (PROTOCOL.md
+1.5).
 
 Layout written by the benchmark's ``generate_test_sets.py``:
 - db pickle: list, one per database folder (sorted names), of ``{i: {"query": relpath, "x", "y"}}``;
-- query pickle: list, one per query folder (sorted), of ``{i: {"query", "x", "y", k: [j, ...]}}`` where
-  ``k`` indexes the database list and ``j`` are that folder's rows with overlap > 0.5.
-``relpath`` is ``<runs_folder><Place><NN>-<Sensor>/LiDAR/<timestamp_ns>.bin``.
+- query pickle: list, one per query folder (sorted), of ``{i: {"query", "x", "y", k: [j, ...]}}``
+  where ``k`` indexes the database list and ``j`` are that folder's rows with overlap > 0.5.
+  ``relpath`` is ``<runs_folder><Place><NN>-<Sensor>/LiDAR/<timestamp_ns>.bin``.
 
-`read_benchmark_pickles` turns them into a `Location` plus a 0/1 overlap matrix (1 = true neighbour), so
-`evaluate` runs on them unchanged; only the > 0.5 relation survives, so use ``positive_overlap`` < 1 and
-keep in mind that the 0.8 homogeneous threshold cannot be applied to these files.
-Both files are read through a restricted unpickler (builtins and NumPy scalars only).
+`read_benchmark_pickles` turns them into a `Location` plus a 0/1 overlap matrix (1 = true
+neighbour), so `evaluate` runs on them unchanged; only the > 0.5 relation survives, so use
+``positive_overlap`` < 1 and keep in mind that the 0.8 homogeneous threshold cannot be applied to
+these files. Both files are read through a restricted unpickler (builtins and NumPy scalars only).
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ def load_pickle(path: str | Path) -> Any:
 
 @dataclass
 class BenchmarkOverlap:
-    """An OverlapMatrix-shaped 0/1 matrix: rows = query global index, cols = database global index."""
+    """An OverlapMatrix-shaped 0/1 matrix: rows = query, cols = database (global)."""
 
     matrix: sp.csr_matrix
     names: list[str]
@@ -80,13 +81,16 @@ class BenchmarkSets:
     overlap: BenchmarkOverlap
     database_folders: list[str]
     query_folders: list[str]
-    pairs: list[tuple[str, str]] = field(default_factory=list)  # every (database, query) combination
+    pairs: list[tuple[str, str]] = field(
+        default_factory=list
+    )  # every (database, query) combination
 
 
 def _entries(sets: Any, path: Path, what: str) -> list[dict[int, dict]]:
     if not isinstance(sets, list) or not all(isinstance(s, dict) for s in sets):
-        raise ValueError(f"{path}: expected a list of dicts (one per {what} folder), "
-                         f"got {type(sets).__name__}")
+        raise ValueError(
+            f"{path}: expected a list of dicts (one per {what} folder), got {type(sets).__name__}"
+        )
     for s in sets:
         if sorted(s) != list(range(len(s))):
             raise ValueError(f"{path}: a {what} set is not keyed 0..n-1")
@@ -111,24 +115,31 @@ def _sequence(name: str, entries: dict[int, dict], root: Path) -> Sequence:
     try:
         stamps = np.array([int(p.stem) for p in paths], dtype=np.int64)
     except ValueError as exc:
-        raise ValueError(f"{name}: scan file names must be integer nanosecond stamps ({exc})") from exc
+        raise ValueError(
+            f"{name}: scan file names must be integer nanosecond stamps ({exc})"
+        ) from exc
     positions = np.array([[float(r["x"]), float(r["y"])] for r in rows], dtype=np.float64)
     return Sequence(name, root / name, paths, stamps, positions.reshape(-1, 2))
 
 
-def read_benchmark_pickles(db_path: str | Path, query_path: str | Path,
-                           root: str | Path = ".") -> BenchmarkSets:
-    """Location + true-neighbour matrix from the benchmark's pickles; ``root`` prefixes the relpaths."""
+def read_benchmark_pickles(
+    db_path: str | Path, query_path: str | Path, root: str | Path = "."
+) -> BenchmarkSets:
+    """Location + true-neighbour matrix from the benchmark's pickles (``root`` + relpaths)."""
     db_path, query_path, root = Path(db_path), Path(query_path), Path(root)
     db_sets = _entries(load_pickle(db_path), db_path, "database")
     query_sets = _entries(load_pickle(query_path), query_path, "query")
     db_names = [_folder_of(s, db_path) for s in db_sets]
     query_names = [_folder_of(s, query_path) for s in query_sets]
     sequences: dict[str, Sequence] = {}
-    for name, entries in [*zip(db_names, db_sets, strict=True),
-                          *zip(query_names, query_sets, strict=True)]:
+    for name, entries in [
+        *zip(db_names, db_sets, strict=True),
+        *zip(query_names, query_sets, strict=True),
+    ]:
         seq = _sequence(name, entries, root)
-        if name in sequences and not np.array_equal(sequences[name].timestamps_ns, seq.timestamps_ns):
+        if name in sequences and not np.array_equal(
+            sequences[name].timestamps_ns, seq.timestamps_ns
+        ):
             raise ValueError(f"{name} is listed in both pickles with different scans")
         sequences[name] = seq
     places = {FolderName.parse(n).place for n in sequences}
@@ -141,8 +152,10 @@ def read_benchmark_pickles(db_path: str | Path, query_path: str | Path,
         for i, row in entries.items():
             for k, db_name in enumerate(db_names):
                 if k not in row:
-                    raise ValueError(f"{query_path}: {name} entry {i} has no neighbour list {k} "
-                                     f"(database {db_name})")
+                    raise ValueError(
+                        f"{query_path}: {name} entry {i} has no neighbour list {k} "
+                        f"(database {db_name})"
+                    )
                 js = np.asarray(row[k], dtype=np.int64)
                 if js.size and (js.min() < 0 or js.max() >= len(db_sets[k])):
                     raise ValueError(f"{query_path}: {name} entry {i} lists rows outside {db_name}")
@@ -159,10 +172,15 @@ def read_benchmark_pickles(db_path: str | Path, query_path: str | Path,
     return BenchmarkSets(location, overlap, db_names, query_names, pairs)
 
 
-def write_benchmark_pickles(location: Location, overlap: Any, database_folders: Iterable[str],
-                            query_folders: Iterable[str], out_dir: str | Path,
-                            threshold: float = 0.5,
-                            runs_folder: str = "data_validation/") -> tuple[Path, Path]:
+def write_benchmark_pickles(
+    location: Location,
+    overlap: Any,
+    database_folders: Iterable[str],
+    query_folders: Iterable[str],
+    out_dir: str | Path,
+    threshold: float = 0.5,
+    runs_folder: str = "data_validation/",
+) -> tuple[Path, Path]:
     """Write the two pickles as ``generate_test_sets.py`` does (builtins only), for the benchmark's
     own evaluators. ``overlap``: OverlapMatrix or (N, N) matrix, rows = query, cols = database."""
     matrix = sp.csr_matrix(getattr(overlap, "matrix", overlap), dtype=np.float32)
@@ -173,9 +191,14 @@ def write_benchmark_pickles(location: Location, overlap: Any, database_folders: 
 
     def entries(name: str) -> dict[int, dict]:
         seq = location.sequences[location.names.index(name)]
-        return {i: {"query": f"{runs_folder}{name}/LiDAR/{int(t)}.bin",
-                    "x": float(seq.positions_m[i, 0]), "y": float(seq.positions_m[i, 1])}
-                for i, t in enumerate(seq.timestamps_ns)}
+        return {
+            i: {
+                "query": f"{runs_folder}{name}/LiDAR/{int(t)}.bin",
+                "x": float(seq.positions_m[i, 0]),
+                "y": float(seq.positions_m[i, 1]),
+            }
+            for i, t in enumerate(seq.timestamps_ns)
+        }
 
     db_sets = [entries(n) for n in db_names]
     query_sets = []
@@ -189,7 +212,10 @@ def write_benchmark_pickles(location: Location, overlap: Any, database_folders: 
         query_sets.append(sets)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    db_file, query_file = out_dir / "helipr_validation_db.pickle", out_dir / "helipr_validation_query.pickle"
+    db_file, query_file = (
+        out_dir / "helipr_validation_db.pickle",
+        out_dir / "helipr_validation_query.pickle",
+    )
     for path, obj in ((db_file, db_sets), (query_file, query_sets)):
         with path.open("wb") as handle:
             pickle.dump(obj, handle, protocol=pickle.HIGHEST_PROTOCOL)

@@ -1,14 +1,18 @@
 """The HeLiPR evaluation protocol behind Table I (PROTOCOL.md 4.1-4.4).
 
 For each (database folder, query folder) pair:
-1. true neighbours of query i = database scans j with ``overlap[i_global, j_global] > positive_overlap``;
+1. true neighbours of query i = database scans j with ``overlap[i_global, j_global] >
+   positive_overlap``;
 2. only queries with at least one true neighbour count (``num_evaluated``);
-3. the top-30 neighbours by descriptor distance give the first correct rank, Recall@N = cumsum / count;
-4. intra pairs (the same folder) skip the first 90 s, search only scans older than t - 30 s and skip a
-   query when fewer than 30 such scans exist; inter pairs (any other folder, same session included) use
-   the whole database.
-AR@N = unweighted mean over pairs, grouped as Table I: database = the group's first session of Ouster and
-of Aeva; Narrow = Aeva + Avia queries, Wide = Ouster + Velodyne queries, all sessions of the group.
+3. the top-30 neighbours by descriptor distance give the first correct rank, Recall@N = cumsum /
+   count;
+4. intra pairs (the same folder) skip the first 90 s, search only scans older than t - 30 s and skip
+   a query when fewer than 30 such scans exist; inter pairs (any other folder, same session
+   included) use the whole database.
+
+AR@N = unweighted mean over pairs, grouped as Table I: database = the group's first session of
+Ouster and of Aeva; Narrow = Aeva + Avia queries, Wide = Ouster + Velodyne queries, all sessions of
+the group.
 """
 
 from __future__ import annotations
@@ -34,7 +38,8 @@ from helios_lpr.types import NARROW_SENSORS, WIDE_SENSORS, FolderName, Location
 
 NS_PER_S = 1_000_000_000
 WIDTHS: dict[str, tuple[str, ...]] = {"Narrow": NARROW_SENSORS, "Wide": WIDE_SENSORS}
-# Bridge sessions are evaluated in two groups so that database and queries overlap (PROTOCOL.md 1.1).
+# Bridge sessions are evaluated in two groups so that database and queries overlap (PROTOCOL.md
+# 1.1).
 DEFAULT_GROUPS: dict[str, dict[str, tuple[int, ...]]] = {
     "Bridge": {"Bridge01": (1, 4), "Bridge02": (2, 3)},
 }
@@ -43,7 +48,7 @@ Table = dict[str, dict[str, list[float] | None]]  # db sensor -> {"Narrow": [30]
 
 @dataclass
 class QueryOutcomes:
-    """Per considered query of one pair (after the intra warm-up / size guards), local row indices."""
+    """Per considered query of one pair (after the intra guards); local rows."""
 
     query_index: np.ndarray  # (Q,) int64 row in the query folder
     top1_index: np.ndarray  # (Q,) int64 row in the database folder, -1 when nothing was retrieved
@@ -78,10 +83,18 @@ class PairResult:
         return self.pr().f1_max
 
     def to_json(self, detail: bool = False) -> dict[str, Any]:
-        out: dict[str, Any] = {"database": self.database, "query": self.query, "recall": self.recall}
+        out: dict[str, Any] = {
+            "database": self.database,
+            "query": self.query,
+            "recall": self.recall,
+        }
         if detail:
-            out.update(num_evaluated=self.num_evaluated, num_queries=self.num_queries,
-                       intra=self.intra, f1_max=self.f1_max)
+            out.update(
+                num_evaluated=self.num_evaluated,
+                num_queries=self.num_queries,
+                intra=self.intra,
+                f1_max=self.f1_max,
+            )
         return out
 
 
@@ -99,8 +112,9 @@ class EvaluationResult:
     def table(self) -> Table:
         """The table of a single-group evaluation (use `tables` when there are several)."""
         if len(self.tables) != 1:
-            raise ValueError(f"this result has {len(self.tables)} groups {list(self.tables)}; "
-                             "use .tables[group]")
+            raise ValueError(
+                f"this result has {len(self.tables)} groups {list(self.tables)}; use .tables[group]"
+            )
         return next(iter(self.tables.values()))
 
     def pair(self, database: str, query: str) -> PairResult:
@@ -129,7 +143,7 @@ class EvaluationResult:
         return out
 
 
-# ---------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Input checks
 
 
@@ -138,25 +152,32 @@ def _overlap_csr(overlap: Any, location: Location) -> sp.csr_matrix:
     matrix = getattr(overlap, "matrix", overlap)
     n = len(location)
     if getattr(matrix, "ndim", 2) != 2 or tuple(matrix.shape) != (n, n):
-        raise ValueError(f"overlap matrix has shape {tuple(matrix.shape)}, but place "
-                         f"{location.place!r} has {n} scans (expected ({n}, {n}))")
+        raise ValueError(
+            f"overlap matrix has shape {tuple(matrix.shape)}, but place "
+            f"{location.place!r} has {n} scans (expected ({n}, {n}))"
+        )
     names = getattr(overlap, "names", None)
     if names:
         if list(names) != location.names:
-            raise ValueError(f"overlap matrix folders {list(names)} do not match the place's folders "
-                             f"{location.names} (order: sorted names)")
+            raise ValueError(
+                f"overlap matrix folders {list(names)} do not match the place's folders "
+                f"{location.names} (order: sorted names)"
+            )
         counts = list(getattr(overlap, "counts", []) or [])
         if counts and counts != [len(s) for s in location.sequences]:
-            raise ValueError(f"overlap matrix scan counts {counts} do not match the folders' "
-                             f"trajectory.csv rows {[len(s) for s in location.sequences]}")
+            raise ValueError(
+                f"overlap matrix scan counts {counts} do not match the folders' "
+                f"trajectory.csv rows {[len(s) for s in location.sequences]}"
+            )
     csr = sp.csr_matrix(matrix, dtype=np.float32)
     if csr.nnz and not np.isfinite(csr.data).all():
         raise ValueError("overlap matrix contains NaN or inf")
     return csr
 
 
-def _checked_descriptors(descriptors: Mapping[str, np.ndarray], location: Location,
-                         needed: Iterable[str]) -> dict[str, np.ndarray]:
+def _checked_descriptors(
+    descriptors: Mapping[str, np.ndarray], location: Location, needed: Iterable[str]
+) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     dims: dict[int, str] = {}
     for name in needed:
@@ -165,17 +186,20 @@ def _checked_descriptors(descriptors: Mapping[str, np.ndarray], location: Locati
         array = check_descriptors(descriptors[name], f"descriptors of {name}")
         expected = len(location.sequences[location.names.index(name)])
         if len(array) != expected:
-            raise ValueError(f"descriptors of {name}: {len(array)} rows but the folder has {expected} "
-                             "scans (one row per trajectory.csv row, in that order)")
+            raise ValueError(
+                f"descriptors of {name}: {len(array)} rows but the folder has {expected} "
+                "scans (one row per trajectory.csv row, in that order)"
+            )
         dims.setdefault(array.shape[1], name)
         out[name] = array
     if len(dims) > 1:
-        raise ValueError(f"descriptor dimensions differ between folders: "
-                         f"{ {d: n for d, n in dims.items()} }")
+        raise ValueError(
+            f"descriptor dimensions differ between folders: { {d: n for d, n in dims.items()} }"
+        )
     return out
 
 
-# ---------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # One pair
 
 
@@ -188,17 +212,28 @@ def _true_lookup(true_mask: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray) -
     return flat.reshape(cols.shape).astype(bool) & valid  # (Q, K)
 
 
-def _outcomes(query_rows: np.ndarray, idx: np.ndarray, dist: np.ndarray, true_mask: sp.csr_matrix,
-              has_true: np.ndarray) -> QueryOutcomes:
+def _outcomes(
+    query_rows: np.ndarray,
+    idx: np.ndarray,
+    dist: np.ndarray,
+    true_mask: sp.csr_matrix,
+    has_true: np.ndarray,
+) -> QueryOutcomes:
     correct = _true_lookup(true_mask, query_rows, idx)
     top1 = idx[:, 0] if idx.shape[1] else np.full(len(query_rows), -1)
     top1_d = dist[:, 0] if dist.shape[1] else np.full(len(query_rows), np.inf, np.float32)
-    return QueryOutcomes(query_rows.astype(np.int64), top1.astype(np.int64), top1_d.astype(np.float32),
-                         first_correct_rank(correct), has_true.astype(bool))
+    return QueryOutcomes(
+        query_rows.astype(np.int64),
+        top1.astype(np.int64),
+        top1_d.astype(np.float32),
+        first_correct_rank(correct),
+        has_true.astype(bool),
+    )
 
 
-def evaluate_inter_pair(db: np.ndarray, queries: np.ndarray, true_mask: sp.csr_matrix,
-                        retriever: Retriever, top_k: int) -> QueryOutcomes:
+def evaluate_inter_pair(
+    db: np.ndarray, queries: np.ndarray, true_mask: sp.csr_matrix, retriever: Retriever, top_k: int
+) -> QueryOutcomes:
     """Whole database, every query (4.2). true_mask: (Q, M) bool CSR of true neighbours."""
     idx, dist = retriever.search(db, queries, top_k)
     has_true = true_mask.getnnz(axis=1) > 0
@@ -206,40 +241,51 @@ def evaluate_inter_pair(db: np.ndarray, queries: np.ndarray, true_mask: sp.csr_m
 
 
 def _intra_chunks(limits: np.ndarray, span: int, max_rows: int) -> Iterable[np.ndarray]:
-    """Positions (into ``limits``, ascending) grouped so a chunk's database sizes differ by <= span."""
+    """Positions (into ``limits``, ascending) grouped so database sizes differ <= span."""
     start = 0
     while start < len(limits):
         stop = start + 1
-        while (stop < len(limits) and stop - start < max_rows
-               and limits[stop] - limits[start] <= span):
+        while (
+            stop < len(limits) and stop - start < max_rows and limits[stop] - limits[start] <= span
+        ):
             stop += 1
         yield np.arange(start, stop)
         start = stop
 
 
-def evaluate_intra_pair(desc: np.ndarray, timestamps_ns: np.ndarray, true_mask: sp.csr_matrix,
-                        retriever: Retriever, config: EvalConfig) -> QueryOutcomes:
+def evaluate_intra_pair(
+    desc: np.ndarray,
+    timestamps_ns: np.ndarray,
+    true_mask: sp.csr_matrix,
+    retriever: Retriever,
+    config: EvalConfig,
+) -> QueryOutcomes:
     """Same-folder pair (4.3): warm-up, database = scans older than t - exclusion, size guard.
 
     Queries are processed in chunks of similar database size: one search over the chunk's largest
-    prefix with k + (size spread) neighbours, then the too-recent ones are dropped, which is exactly
-    the top-k of each query's own prefix.
+      prefix with k + (size spread) neighbours, then the too-recent ones are dropped, which is
+      exactly the top-k of each query's own prefix.
     """
     ts = np.asarray(timestamps_ns, dtype=np.int64)
-    order = np.argsort(ts, kind="stable")  # time order (trajectory.csv is already sorted in practice)
+    order = np.argsort(
+        ts, kind="stable"
+    )  # time order (trajectory.csv is already sorted in practice)
     ts_sorted = ts[order]
     desc_sorted = desc[order]
     exclude_ns = int(round(config.intra_exclude_s * NS_PER_S))
     warmup_ns = int(round(config.intra_warmup_s * NS_PER_S))
     # Database of the query at sorted position p = sorted positions [0, limit[p]).
     limit = np.searchsorted(ts_sorted, ts_sorted - exclude_ns, side="left")
-    considered = np.flatnonzero(((ts_sorted - ts_sorted[0]) >= warmup_ns)
-                                & (limit >= config.intra_min_database))
+    considered = np.flatnonzero(
+        ((ts_sorted - ts_sorted[0]) >= warmup_ns) & (limit >= config.intra_min_database)
+    )
     # True neighbours in sorted coordinates, restricted to each query's own database.
     sorted_mask = true_mask[order][:, order].tocoo()
     keep = sorted_mask.col < limit[sorted_mask.row]
-    allowed = sp.csr_matrix((np.ones(int(keep.sum()), bool), (sorted_mask.row[keep],
-                             sorted_mask.col[keep])), shape=true_mask.shape)
+    allowed = sp.csr_matrix(
+        (np.ones(int(keep.sum()), bool), (sorted_mask.row[keep], sorted_mask.col[keep])),
+        shape=true_mask.shape,
+    )
     has_true = allowed.getnnz(axis=1)[considered] > 0
     k = config.top_k
     idx_all = np.full((len(considered), k), -1, np.int64)
@@ -261,27 +307,39 @@ def evaluate_intra_pair(desc: np.ndarray, timestamps_ns: np.ndarray, true_mask: 
     return outcomes
 
 
-def evaluate_pair(descriptors: Mapping[str, np.ndarray], overlap: sp.csr_matrix, location: Location,
-                  database: str, query: str, config: EvalConfig, retriever: Retriever) -> PairResult:
-    """Recall@1..k of one (database folder, query folder) pair; intra when they are the same folder."""
+def evaluate_pair(
+    descriptors: Mapping[str, np.ndarray],
+    overlap: sp.csr_matrix,
+    location: Location,
+    database: str,
+    query: str,
+    config: EvalConfig,
+    retriever: Retriever,
+) -> PairResult:
+    """Recall@1..k of one (database folder, query folder) pair (intra if it is one folder)."""
     q_slice, db_slice = location.slice_of(query), location.slice_of(database)
     true_mask = overlap[q_slice, db_slice] > config.positive_overlap  # (Q, M) bool CSR
     intra = database == query
     if intra:
         seq = location.sequences[location.names.index(query)]
-        outcomes = evaluate_intra_pair(descriptors[query], seq.timestamps_ns, true_mask.tocsr(),
-                                       retriever, config)
+        outcomes = evaluate_intra_pair(
+            descriptors[query], seq.timestamps_ns, true_mask.tocsr(), retriever, config
+        )
     else:
-        outcomes = evaluate_inter_pair(descriptors[database], descriptors[query], true_mask.tocsr(),
-                                       retriever, config.top_k)
+        outcomes = evaluate_inter_pair(
+            descriptors[database], descriptors[query], true_mask.tocsr(), retriever, config.top_k
+        )
     evaluated = outcomes.has_true
     n_eval = int(evaluated.sum())
-    recall = (recall_at_n(outcomes.first_rank[evaluated], n_eval, config.top_k).tolist()
-              if n_eval else None)
+    recall = (
+        recall_at_n(outcomes.first_rank[evaluated], n_eval, config.top_k).tolist()
+        if n_eval
+        else None
+    )
     return PairResult(database, query, recall, n_eval, intra, outcomes)
 
 
-# ---------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Table I layout
 
 
@@ -295,9 +353,10 @@ class GroupLayout:
     others: list[str]  # query folders of sensors in neither width (evaluated, not tabulated)
 
 
-def table_layout(location: Location, config: EvalConfig,
-                 groups: Mapping[str, Iterable[int]] | None = None) -> list[GroupLayout]:
-    """Table I groups of a location; ``groups`` maps a label to its sessions (e.g. Bridge01: 1, 4)."""
+def table_layout(
+    location: Location, config: EvalConfig, groups: Mapping[str, Iterable[int]] | None = None
+) -> list[GroupLayout]:
+    """Table I groups of a location; ``groups`` maps label -> sessions (Bridge01: 1, 4)."""
     folders = [FolderName.parse(n) for n in location.names]
     sessions = sorted({f.session for f in folders})
     if groups is None:
@@ -308,15 +367,41 @@ def table_layout(location: Location, config: EvalConfig,
     for label, group_sessions in groups.items():
         members = [f for f in folders if f.session in set(group_sessions)]
         if not members:
-            raise ValueError(f"group {label!r}: no folder of place {location.place!r} has a session in "
-                             f"{sorted(group_sessions)} (have {sessions})")
+            raise ValueError(
+                f"group {label!r}: no folder of place {location.place!r} has a session in "
+                f"{sorted(group_sessions)} (have {sessions})"
+            )
         first = min(f.session for f in members)
-        databases = {s: str(f) for s in config.database_sensors for f in members
-                     if f.session == first and f.sensor == s}
-        queries = {w: [str(f) for f in members if f.sensor in sensors] for w, sensors in WIDTHS.items()}
+        databases = {
+            s: str(f)
+            for s in config.database_sensors
+            for f in members
+            if f.session == first and f.sensor == s
+        }
+        queries = {
+            w: [str(f) for f in members if f.sensor in sensors] for w, sensors in WIDTHS.items()
+        }
         others = [str(f) for f in members if not any(f.sensor in s for s in WIDTHS.values())]
         layouts.append(GroupLayout(label, databases, queries, others))
     return layouts
+
+
+def _layout_pairs(layouts: list[GroupLayout]) -> list[tuple[str, str]]:
+    return [
+        (db, q)
+        for g in layouts
+        for db in g.databases.values()
+        for q in [*g.queries["Narrow"], *g.queries["Wide"], *g.others]
+    ]
+
+
+def table_pairs(
+    location: Location,
+    config: EvalConfig | None = None,
+    groups: Mapping[str, Iterable[int]] | None = None,
+) -> list[tuple[str, str]]:
+    """The (database, query) folder pairs `evaluate` runs by default (Table I layout)."""
+    return _layout_pairs(table_layout(location, config or EvalConfig(), groups))
 
 
 def _build_tables(pairs: list[PairResult], layouts: list[GroupLayout]):
@@ -328,22 +413,31 @@ def _build_tables(pairs: list[PairResult], layouts: list[GroupLayout]):
         for sensor, db in g.databases.items():
             keys = {w: [(db, q) for q in qs if (db, q) in by_key] for w, qs in g.queries.items()}
             cells[g.label][sensor] = keys
-            tables[g.label][sensor] = {w: mean_recall([by_key[k].recall for k in ks])
-                                       for w, ks in keys.items()}
+            tables[g.label][sensor] = {
+                w: mean_recall([by_key[k].recall for k in ks]) for w, ks in keys.items()
+            }
     return tables, cells
 
 
-def evaluate(descriptors: Mapping[str, np.ndarray], overlap: Any, location: Location,
-             config: EvalConfig | None = None, retriever: Retriever | None = None,
-             groups: Mapping[str, Iterable[int]] | None = None,
-             pairs: Iterable[tuple[str, str]] | None = None, method: str | None = None,
-             progress: bool = False,
-             on_pair: Callable[[PairResult], None] | None = None) -> EvaluationResult:
+def evaluate(
+    descriptors: Mapping[str, np.ndarray],
+    overlap: Any,
+    location: Location,
+    config: EvalConfig | None = None,
+    retriever: Retriever | None = None,
+    groups: Mapping[str, Iterable[int]] | None = None,
+    pairs: Iterable[tuple[str, str]] | None = None,
+    method: str | None = None,
+    progress: bool = False,
+    on_pair: Callable[[PairResult], None] | None = None,
+) -> EvaluationResult:
     """Evaluate descriptors of one place under the benchmark protocol.
 
-    descriptors: folder name -> (N, D) descriptors in trajectory.csv row order (extra folders ignored).
-    overlap: an OverlapMatrix (``.matrix`` rows = query, cols = database; ``.names``/``.counts`` checked
-      when present) or a bare (N, N) scipy sparse / dense matrix in the place's global index.
+    descriptors: folder name -> (N, D) descriptors in trajectory.csv row order (extra folders
+      ignored).
+    overlap: an OverlapMatrix (``.matrix`` rows = query, cols = database; ``.names``/``.counts``
+      checked when present) or a bare (N, N) scipy sparse / dense matrix in the place's global
+      index.
     retriever: any ``search(db, queries, k)``; default exact faiss L2 (config.retrieval_*).
     groups: label -> sessions, e.g. {"Bridge01": [1, 4], "Bridge02": [2, 3]} (default for "Bridge").
     pairs: explicit (database, query) folder pairs instead of the Table I ones (e.g. the homogeneous
@@ -355,15 +449,14 @@ def evaluate(descriptors: Mapping[str, np.ndarray], overlap: Any, location: Loca
     retriever = retriever or make_retriever(config.retrieval_metric, config.retrieval_index)
     matrix = _overlap_csr(overlap, location)
     layouts = table_layout(location, config, groups)
-    if pairs is None:
-        pairs = [(db, q) for g in layouts for db in g.databases.values()
-                 for q in [*g.queries["Narrow"], *g.queries["Wide"], *g.others]]
-    pairs = list(dict.fromkeys(pairs))  # unique, order kept
+    pairs = list(dict.fromkeys(pairs if pairs is not None else _layout_pairs(layouts)))  # unique
     for db, q in pairs:
         for name in (db, q):
             if name not in location.names:
-                raise ValueError(f"pair ({db}, {q}): folder {name!r} is not part of place "
-                                 f"{location.place!r} ({location.names})")
+                raise ValueError(
+                    f"pair ({db}, {q}): folder {name!r} is not part of place "
+                    f"{location.place!r} ({location.names})"
+                )
     desc = _checked_descriptors(descriptors, location, sorted({n for pair in pairs for n in pair}))
     results = []
     for db, q in tqdm(pairs, desc=f"evaluate {location.place}", disable=not progress):
@@ -375,8 +468,10 @@ def evaluate(descriptors: Mapping[str, np.ndarray], overlap: Any, location: Loca
     return EvaluationResult(results, tables, cells, method=method, places=[location.place])
 
 
-def merge_results(results: Iterable[EvaluationResult], method: str | None = None) -> EvaluationResult:
-    """One result over several places (e.g. Roundabout, Town, Bridge); group labels must be distinct."""
+def merge_results(
+    results: Iterable[EvaluationResult], method: str | None = None
+) -> EvaluationResult:
+    """One result over several places (Roundabout, Town, Bridge); group labels must be distinct."""
     results = list(results)
     merged = EvaluationResult([], {}, {}, method=method or (results[0].method if results else None))
     for r in results:

@@ -1,5 +1,6 @@
-"""Report of one or several methods: metrics.json, a Table I Markdown table, Recall@N and PR plots,
-a trajectory map of correct / wrong top-1 retrievals, and a self-contained HTML page (PNG as base64).
+"""Report of one or several methods: metrics.json, a Table I Markdown table, Recall@N and PR
+plots, a trajectory map of correct / wrong top-1 retrievals, and a self-contained HTML page (PNGs
+embedded as base64).
 
 Plots use matplotlib's object API (`Figure`, Agg canvas): no global backend or pyplot state.
 """
@@ -21,7 +22,9 @@ from helios_lpr.types import Location, Sequence
 WIDTH_NAMES = ("Narrow", "Wide")
 
 
-def _as_methods(results: EvaluationResult | Mapping[str, EvaluationResult]) -> dict[str, EvaluationResult]:
+def _as_methods(
+    results: EvaluationResult | Mapping[str, EvaluationResult],
+) -> dict[str, EvaluationResult]:
     if isinstance(results, EvaluationResult):
         return {results.method or "method": results}
     if not results:
@@ -87,14 +90,23 @@ def metrics_dict(methods: Mapping[str, EvaluationResult]) -> dict[str, Any]:
     return out
 
 
-# ---------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Plots
 
 
 def _figure(n_rows: int, n_cols: int, size: tuple[float, float]):
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(size[0] * n_cols, size[1] * n_rows), layout="constrained")
+    # Fixed margins instead of constrained layout: layout solving costs more than drawing here.
+    fig = Figure(figsize=(size[0] * n_cols, size[1] * n_rows))
+    fig.subplots_adjust(
+        left=0.3 / n_cols,
+        right=1 - 0.05 / n_cols,
+        bottom=0.45 / (size[1] * n_rows),
+        top=1 - 0.35 / (size[1] * n_rows),
+        wspace=0.35,
+        hspace=0.45,
+    )
     axes = np.asarray(fig.subplots(n_rows, n_cols, squeeze=False))  # (R, C)
     return fig, axes
 
@@ -132,8 +144,13 @@ def plot_pr(methods: Mapping[str, EvaluationResult], path: Path) -> Path:
             pr = result.cell_pr(g, s, w)
             if pr.thresholds.size:
                 ax.plot(pr.recall, pr.precision, label=f"{name} F1max {pr.f1_max:.3f}")
-        ax.set(title=f"DB {s} - {g} {w}", xlabel="recall", ylabel="precision",
-               xlim=(0, 1), ylim=(0, 1.02))
+        ax.set(
+            title=f"DB {s} - {g} {w}",
+            xlabel="recall",
+            ylabel="precision",
+            xlim=(0, 1),
+            ylim=(0, 1.02),
+        )
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
     fig.savefig(path, dpi=90)
@@ -148,12 +165,17 @@ def _sequences(locations: Location | Iterable[Location] | None) -> dict[str, Seq
     return {s.name: s for loc in locations for s in loc.sequences}
 
 
-def plot_trajectory_map(result: EvaluationResult, sequences: Mapping[str, Sequence], path: Path,
-                        title: str = "") -> Path | None:
-    """Per database folder: its trajectory and every evaluated query of its Table I pairs, green when
-    the top-1 retrieval is a true neighbour, red when not (queries without a true neighbour grey)."""
-    panels = [(g, s, db) for g, t in result.tables.items() for s in t
-              for db in {d for w in WIDTH_NAMES for d, _ in result.cells[g][s][w]}]
+def plot_trajectory_map(
+    result: EvaluationResult, sequences: Mapping[str, Sequence], path: Path, title: str = ""
+) -> Path | None:
+    """Per database folder: its trajectory and every evaluated query of its Table I pairs, green
+    when the top-1 retrieval is a true neighbour, red when not (grey: no true neighbour)."""
+    panels = [
+        (g, s, db)
+        for g, t in result.tables.items()
+        for s in t
+        for db in {d for w in WIDTH_NAMES for d, _ in result.cells[g][s][w]}
+    ]
     panels = [p for p in panels if p[2] in sequences]
     if not panels:
         return None
@@ -170,8 +192,11 @@ def plot_trajectory_map(result: EvaluationResult, sequences: Mapping[str, Sequen
             pts[None].append(qxy[~o.has_true])
             pts[True].append(qxy[o.has_true & o.top1_correct])
             pts[False].append(qxy[o.has_true & ~o.top1_correct])
-        for key, color, label in ((None, "0.85", "no true neighbour"), (True, "tab:green", "top-1 correct"),
-                                  (False, "tab:red", "top-1 wrong")):
+        for key, color, label in (
+            (None, "0.85", "no true neighbour"),
+            (True, "tab:green", "top-1 correct"),
+            (False, "tab:red", "top-1 wrong"),
+        ):
             if pts[key]:
                 arr = np.concatenate(pts[key])
                 ax.scatter(arr[:, 0], arr[:, 1], s=4, color=color, label=f"{label} ({len(arr)})")
@@ -181,14 +206,15 @@ def plot_trajectory_map(result: EvaluationResult, sequences: Mapping[str, Sequen
     return path
 
 
-# ---------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # HTML
 
 
 def _html_table(header: list[str], rows: list[list[Any]]) -> str:
     head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>"
-                   for r in rows)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows
+    )
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
@@ -206,26 +232,40 @@ def _runtime_rows(runtime: Mapping[str, Any]) -> list[list[str]]:
         inf = (d.get("inference") or {}).get("median_ms")
         ret = (d.get("retrieval_single") or {}).get("median_ms")
         total = d.get("total_ms")
-        rows.append([name, "-" if inf is None else f"{inf:.1f}", "-" if ret is None else f"{ret:.2f}",
-                     "-" if total is None else f"{total:.1f}", d.get("database_size", "-"),
-                     d.get("descriptor_dim", "-")])
+        rows.append(
+            [
+                name,
+                "-" if inf is None else f"{inf:.1f}",
+                "-" if ret is None else f"{ret:.2f}",
+                "-" if total is None else f"{total:.1f}",
+                d.get("database_size", "-"),
+                d.get("descriptor_dim", "-"),
+            ]
+        )
     return rows
 
 
-_CSS = ("body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;"
-        "margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:center}"
-        "img{max-width:100%}")
+_CSS = (
+    "body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;"
+    "margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:center}"
+    "img{max-width:100%}"
+)
 
 
-def write_report(results: EvaluationResult | Mapping[str, EvaluationResult], out_dir: str | Path,
-                 location: Location | Iterable[Location] | None = None,
-                 extra: Mapping[str, Any] | None = None, runtime: Mapping[str, Any] | None = None,
-                 title: str = "HeLiOS evaluation") -> dict[str, Path]:
+def write_report(
+    results: EvaluationResult | Mapping[str, EvaluationResult],
+    out_dir: str | Path,
+    location: Location | Iterable[Location] | None = None,
+    extra: Mapping[str, Any] | None = None,
+    runtime: Mapping[str, Any] | None = None,
+    title: str = "HeLiOS evaluation",
+) -> dict[str, Path]:
     """Write metrics.json, table.md, recall.png, pr.png, map_<method>.png and report.html.
 
     results: one EvaluationResult or {method: EvaluationResult} (one combined table).
     location: the Location(s) whose positions draw the trajectory maps (maps skipped without).
-    extra: JSON-serialisable notes stored in metrics.json and shown in the page (config, seeds, ...).
+    extra: JSON-serialisable notes stored in metrics.json and shown in the page (config, seeds,
+      ...).
     runtime: {method: RuntimeReport or its to_dict()} for the Table V runtime table.
     """
     methods = _as_methods(results)
@@ -234,8 +274,9 @@ def write_report(results: EvaluationResult | Mapping[str, EvaluationResult], out
     files: dict[str, Path] = {}
     metrics = {"methods": metrics_dict(methods), "extra": dict(extra or {})}
     if runtime:
-        metrics["runtime"] = {k: (v.to_dict() if hasattr(v, "to_dict") else dict(v))
-                              for k, v in runtime.items()}
+        metrics["runtime"] = {
+            k: (v.to_dict() if hasattr(v, "to_dict") else dict(v)) for k, v in runtime.items()
+        }
     files["metrics"] = out / "metrics.json"
     files["metrics"].write_text(json.dumps(metrics, indent=1, default=_json_default))
     files["table"] = out / "table.md"
@@ -245,7 +286,9 @@ def write_report(results: EvaluationResult | Mapping[str, EvaluationResult], out
     sequences = _sequences(location)
     maps = []
     for i, (name, result) in enumerate(methods.items()):
-        path = plot_trajectory_map(result, sequences, out / f"map_{i}_{_slug(name)}.png", title=name)
+        path = plot_trajectory_map(
+            result, sequences, out / f"map_{i}_{_slug(name)}.png", title=name
+        )
         if path is not None:
             files[f"map:{name}"] = path
             maps.append((name, path))
@@ -260,26 +303,50 @@ def _render_html(methods, maps, files, metrics, runtime, extra, title) -> str:
     for name, m in metrics["methods"].items():
         for g, by_sensor in m["summary"].items():
             for s, by_width in by_sensor.items():
-                f1_rows.append([name, g, s] + [
-                    "-" if by_width[w]["F1max"] is None else f"{by_width[w]['F1max']:.3f}"
-                    for w in WIDTH_NAMES])
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-             f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
-             "<h2>AR@1 / AR@5 (Table I layout; N = Aeva + Avia queries, W = Ouster + Velodyne)</h2>",
-             _html_table(header, rows),
-             "<h2>F1max (top-1 distance threshold, queries of each cell pooled)</h2>",
-             _html_table(["Method", "Group", "DB", "Narrow", "Wide"], f1_rows)]
+                f1_rows.append(
+                    [name, g, s]
+                    + [
+                        "-" if by_width[w]["F1max"] is None else f"{by_width[w]['F1max']:.3f}"
+                        for w in WIDTH_NAMES
+                    ]
+                )
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+        f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
+        "<h2>AR@1 / AR@5 (Table I layout; N = Aeva + Avia queries, W = Ouster + Velodyne)</h2>",
+        _html_table(header, rows),
+        "<h2>F1max (top-1 distance threshold, queries of each cell pooled)</h2>",
+        _html_table(["Method", "Group", "DB", "Narrow", "Wide"], f1_rows),
+    ]
     if runtime:
-        parts += ["<h2>Runtime per scan (Table V split)</h2>",
-                  _html_table(["Method", "inference incl. preprocessing [ms]", "retrieval [ms]",
-                               "total [ms]", "database scans", "dim"], _runtime_rows(runtime))]
-    parts += ["<h2>Recall@N</h2>", _img(files["recall"]), "<h2>Precision-recall</h2>",
-              _img(files["pr"])]
+        parts += [
+            "<h2>Runtime per scan (Table V split)</h2>",
+            _html_table(
+                [
+                    "Method",
+                    "inference incl. preprocessing [ms]",
+                    "retrieval [ms]",
+                    "total [ms]",
+                    "database scans",
+                    "dim",
+                ],
+                _runtime_rows(runtime),
+            ),
+        ]
+    parts += [
+        "<h2>Recall@N</h2>",
+        _img(files["recall"]),
+        "<h2>Precision-recall</h2>",
+        _img(files["pr"]),
+    ]
     for name, path in maps:
         parts += [f"<h2>Top-1 retrievals on the map: {html.escape(name)}</h2>", _img(path)]
     if extra:
-        parts += ["<h2>Notes</h2><pre>"
-                  + html.escape(json.dumps(extra, indent=1, default=_json_default)) + "</pre>"]
+        parts += [
+            "<h2>Notes</h2><pre>"
+            + html.escape(json.dumps(extra, indent=1, default=_json_default))
+            + "</pre>"
+        ]
     parts.append("</body></html>")
     return "\n".join(parts)
 

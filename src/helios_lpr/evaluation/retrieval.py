@@ -1,17 +1,18 @@
 """Nearest-neighbour retrieval of global descriptors (PROTOCOL.md 4.2: exact Euclidean, k = 30).
 
-Every retriever has ``search(db (M, D), queries (Q, D), k) -> (indices (Q, k'), distances (Q, k'))`` with
-``k' = min(k, M)``, rows sorted by (distance, database index), so equal distances always come out in
-database order whatever the backend. Distances are "smaller is closer": squared L2 for ``metric="l2"``,
-the negated inner product for ``metric="ip"``.
+Every retriever has ``search(db (M, D), queries (Q, D), k) -> (indices (Q, k'), distances (Q, k'))``
+with ``k' = min(k, M)``, rows sorted by (distance, database index), so equal distances always come
+out in database order whatever the backend. Distances are "smaller is closer": squared L2 for
+``metric="l2"``, the negated inner product for ``metric="ip"``.
 
-- `FaissRetriever(index="flat")`: exact (faiss IndexFlatL2 / IndexFlatIP), the default of the protocol.
+- `FaissRetriever(index="flat")`: exact (faiss IndexFlatL2 / IndexFlatIP), the default of the
+  protocol.
 - `FaissRetriever(index="hnsw" | "ivf")`: approximate, for very large databases; measure its recall
   against the exact one with `approximate_recall`.
 - `BruteForceRetriever`: plain numpy in float64, the reference the tests compare faiss with.
 
-Handcrafted methods with their own distance (Scan Context's column-shift cosine) pass any object with a
-``search`` method of the same signature.
+Handcrafted methods with their own distance (Scan Context's column-shift cosine) pass any object
+with a ``search`` method of the same signature.
 """
 
 from __future__ import annotations
@@ -27,26 +28,33 @@ IndexKind = Literal["flat", "hnsw", "ivf"]
 
 @runtime_checkable
 class Retriever(Protocol):
-    def search(self, db: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]: ...
+    def search(
+        self, db: np.ndarray, queries: np.ndarray, k: int
+    ) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 def check_descriptors(array: np.ndarray, where: str) -> np.ndarray:
-    """(N, D) finite float array -> C-contiguous float32; raises ValueError naming ``where`` otherwise."""
+    """(N, D) finite real array -> C-contiguous float32; else ValueError naming ``where``."""
     array = np.asarray(array)
     if array.ndim != 2:
-        raise ValueError(f"{where}: descriptors must be a 2-D (N, D) array, got shape {array.shape}")
+        raise ValueError(
+            f"{where}: descriptors must be a 2-D (N, D) array, got shape {array.shape}"
+        )
     if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
         raise ValueError(f"{where}: descriptors must be real numbers, got dtype {array.dtype}")
     finite = np.isfinite(array).all(axis=1)
     if not finite.all():
         bad = np.flatnonzero(~finite)
         raise ValueError(
-            f"{where}: {bad.size} descriptor row(s) contain NaN or inf (first rows: {bad[:5].tolist()})"
+            f"{where}: {bad.size} descriptor row(s) contain NaN or inf "
+            f"(first rows: {bad[:5].tolist()})"
         )
     return np.ascontiguousarray(array, dtype=np.float32)
 
 
-def _check_search_args(db: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _check_search_args(
+    db: np.ndarray, queries: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
     db = check_descriptors(db, "retrieval database")
     queries = check_descriptors(queries, "retrieval queries")
     if db.shape[1] != queries.shape[1]:
@@ -72,10 +80,11 @@ def sort_neighbours(indices: np.ndarray, distances: np.ndarray) -> tuple[np.ndar
 def rerank_exact(
     db: np.ndarray, queries: np.ndarray, candidates: np.ndarray, metric: Metric, k: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Recompute the distances of (Q, C) candidate indices in float64 and keep the k best by (distance, index).
+    """Recompute the distances of (Q, C) candidates in float64; keep k by (distance, index).
 
-    BLAS-based distances depend on the kernel path (faiss switches at 20 queries); recomputing the few
-    candidates directly makes equal descriptors tie exactly, so the tie rule is backend-independent.
+    BLAS-based distances depend on the kernel path (faiss switches at 20 queries); recomputing the
+    few candidates directly makes equal descriptors tie exactly, so the tie rule is
+    backend-independent.
     """
     rows = max(1, int(_RERANK_BYTES // max(1, candidates.shape[1] * db.shape[1] * 8)))
     out_i, out_d = [], []
@@ -133,13 +142,13 @@ class BruteForceRetriever:
 class FaissRetriever:
     """faiss search; ``index="flat"`` is exact, ``"hnsw"`` / ``"ivf"`` are approximate.
 
-    hnsw_m, ef_construction, ef_search: HNSW graph degree and build/search breadth (larger = closer to
-    exact, slower). HNSW insertion is multi-threaded, so its graph (not the flat results) may vary
-    with the thread count.
+    hnsw_m, ef_construction, ef_search: HNSW graph degree and build/search breadth (larger = closer
+      to exact, slower). HNSW insertion is multi-threaded, so its graph (not the flat results) may
+      vary with the thread count.
     nlist, nprobe: IVF cells (default ~4 sqrt(M)) and cells visited per query.
-    seed: k-means seed of the IVF training.
+    seed: k-means seed of the IVF training (and of its ``train_rows`` subsample).
     tie_margin: extra neighbours asked from faiss so that ties at the k-th place are resolved by
-    database index (`rerank_exact`), not by faiss's heap order.
+      database index (`rerank_exact`), not by faiss's heap order.
     """
 
     metric: Metric = "l2"
@@ -150,10 +159,11 @@ class FaissRetriever:
     nlist: int | None = None
     nprobe: int = 16
     seed: int = 1234
+    train_rows: int | None = None  # IVF: train k-means on this many rows drawn with ``seed``
     tie_margin: int = 8
 
     def build(self, db: np.ndarray):
-        """The faiss index over ``db`` (M, D); reuse it with `search_index` for many query batches."""
+        """The faiss index over ``db`` (M, D); reuse it with `search_index`."""
         import faiss
 
         db = check_descriptors(db, "retrieval database")
@@ -170,17 +180,23 @@ class FaissRetriever:
             quantizer = faiss.IndexFlatL2(dim) if self.metric == "l2" else faiss.IndexFlatIP(dim)
             index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss_metric)
             index.cp.seed = self.seed
-            index.train(db)
+            index.train(self._training_rows(db))
             index.nprobe = min(self.nprobe, nlist)
         else:
             raise ValueError(f"unknown faiss index kind {self.index!r} (flat, hnsw, ivf)")
         index.add(db)  # faiss's Python wrapper keeps the IVF quantizer alive with the index
         return index
 
+    def _training_rows(self, db: np.ndarray) -> np.ndarray:
+        if self.train_rows is None or self.train_rows >= len(db):
+            return db
+        rng = np.random.default_rng(self.seed)
+        return db[np.sort(rng.choice(len(db), self.train_rows, replace=False))]
+
     def search_index(
         self, index, queries: np.ndarray, k: int, db: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Search a prebuilt index; pass ``db`` to apply the exact re-rank (always done by `search`)."""
+        """Search a prebuilt index; pass ``db`` for the exact re-rank (`search` always does)."""
         queries = check_descriptors(queries, "retrieval queries")
         if queries.shape[1] != index.d:
             raise ValueError(
@@ -194,8 +210,9 @@ class FaissRetriever:
         if self.metric == "ip":
             distances = -distances
         distances = np.where(indices < 0, np.inf, distances)  # approximate: fewer than k found
-        indices, distances = sort_neighbours(np.where(indices < 0, np.iinfo(np.int64).max, indices),
-                                             distances)
+        indices, distances = sort_neighbours(
+            np.where(indices < 0, np.iinfo(np.int64).max, indices), distances
+        )
         indices = np.where(np.isfinite(distances), indices, -1)
         return indices[:, :k], distances[:, :k].astype(np.float32)
 

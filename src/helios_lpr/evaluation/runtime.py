@@ -1,8 +1,9 @@
-"""The runtime split of Table V: inference (preprocessing included) and retrieval against ~1.6k scans.
+"""The runtime split of Table V: inference (preprocessing included) and retrieval vs ~1.6k scans.
 
-`measure_inference` times a ``describe(scans) -> (B, D)`` callable on raw scans, so whatever the callable
-does (crop, downsample, /100, voxelise, forward) is counted, as in the paper. `measure_retrieval` times
-top-k search of single queries (the online case) and of a query batch (per query, amortised).
+`measure_inference` times a ``describe(scans) -> (B, D)`` callable on raw scans, so whatever the
+callable does (crop, downsample, /100, voxelise, forward) is counted, as in the paper.
+`measure_retrieval` times top-k search of single queries (the online case) and of a query batch (per
+query, amortised).
 """
 
 from __future__ import annotations
@@ -62,8 +63,12 @@ def _timed(fn: Callable[[], object]) -> float:
     return time.perf_counter() - start
 
 
-def measure_inference(describe: Callable[[list[np.ndarray]], np.ndarray], scans: Sequence[np.ndarray],
-                      warmup: int = 2, repeats: int = 1) -> Timing:
+def measure_inference(
+    describe: Callable[[list[np.ndarray]], np.ndarray],
+    scans: Sequence[np.ndarray],
+    warmup: int = 2,
+    repeats: int = 1,
+) -> Timing:
     """Per-scan time of ``describe([scan])`` on each raw scan (batch of one: the online case)."""
     if not scans:
         raise ValueError("measure_inference: no scans given")
@@ -73,8 +78,13 @@ def measure_inference(describe: Callable[[list[np.ndarray]], np.ndarray], scans:
     return Timing.from_seconds(seconds)
 
 
-def measure_retrieval(db: np.ndarray, queries: np.ndarray, k: int = 30,
-                      retriever: Retriever | None = None, max_single: int = 200) -> tuple[Timing, float]:
+def measure_retrieval(
+    db: np.ndarray,
+    queries: np.ndarray,
+    k: int = 30,
+    retriever: Retriever | None = None,
+    max_single: int = 200,
+) -> tuple[Timing, float]:
     """(single-query timing, batched ms per query) of ``retriever.search`` against ``db`` (M, D).
 
     A faiss retriever is timed on a prebuilt index (the index is built once when the database is
@@ -92,20 +102,28 @@ def measure_retrieval(db: np.ndarray, queries: np.ndarray, k: int = 30,
             return retriever.search(db, q, k)
 
     search(queries[:1])  # warm-up
-    single = [_timed(lambda i=i: search(queries[i : i + 1]))
-              for i in range(min(max_single, len(queries)))]
+    single = [
+        _timed(lambda i=i: search(queries[i : i + 1])) for i in range(min(max_single, len(queries)))
+    ]
     batched = _timed(lambda: search(queries)) / len(queries)
     return Timing.from_seconds(single), batched * 1e3
 
 
-def runtime_report(db: np.ndarray, queries: np.ndarray, k: int = 30,
-                   describe: Callable[[list[np.ndarray]], np.ndarray] | None = None,
-                   scans: Sequence[np.ndarray] | None = None,
-                   retriever: Retriever | None = None) -> RuntimeReport:
-    """Table V for one method: inference on ``scans`` (if a describe callable is given) + retrieval."""
+def runtime_report(
+    db: np.ndarray,
+    queries: np.ndarray,
+    k: int = 30,
+    describe: Callable[[list[np.ndarray]], np.ndarray] | None = None,
+    scans: Sequence[np.ndarray] | None = None,
+    retriever: Retriever | None = None,
+) -> RuntimeReport:
+    """Table V for one method: inference on ``scans`` (with a describe callable) + retrieval."""
     inference = measure_inference(describe, scans) if describe is not None and scans else None
     retriever = retriever or FaissRetriever()
     single, batched = measure_retrieval(db, queries, k, retriever)
-    name = (f"faiss-{retriever.index}-{retriever.metric}" if isinstance(retriever, FaissRetriever)
-            else type(retriever).__name__)
+    name = (
+        f"faiss-{retriever.index}-{retriever.metric}"
+        if isinstance(retriever, FaissRetriever)
+        else type(retriever).__name__
+    )
     return RuntimeReport(inference, single, batched, int(len(db)), int(db.shape[1]), name)

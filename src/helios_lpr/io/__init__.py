@@ -1,10 +1,20 @@
-"""Scan readers and writers, sequences, preprocessing to the benchmark layout, poses, pickles, pcap."""
+"""Scan readers and writers, sequences, benchmark preprocessing, poses, pickles, Ouster pcap."""
 
 from __future__ import annotations
 
 from helios_lpr.io.benchmark import select_keyframes, write_scan, write_sequence
 from helios_lpr.io.errors import ScanFormatError
+from helios_lpr.io.ouster_pcap import load_ouster_pcap
+from helios_lpr.io.pickles import UnsafePickleError, load_pickle, safe_load_pickle
+from helios_lpr.io.poses import (
+    load_helipr_gt,
+    load_kitti_poses,
+    load_mulran_poses,
+    match_poses,
+    nearest_poses,
+)
 from helios_lpr.io.preprocess import (
+    crop_livox_fov,
     crop_range,
     downsample_to_size,
     normalize_intensity,
@@ -26,17 +36,27 @@ __all__ = [
     "FORMATS",
     "RECORD_DTYPES",
     "ScanFormatError",
+    "UnsafePickleError",
     "count_non_finite",
+    "crop_livox_fov",
     "crop_range",
     "downsample_to_size",
     "list_places",
     "list_sequences",
+    "load_helipr_gt",
+    "load_kitti_poses",
     "load_location",
+    "load_mulran_poses",
+    "load_ouster_pcap",
+    "load_pickle",
     "load_records",
     "load_scan",
     "load_sequence",
+    "match_poses",
+    "nearest_poses",
     "normalize_intensity",
     "resolve_format",
+    "safe_load_pickle",
     "select_keyframes",
     "to_benchmark",
     "write_records",

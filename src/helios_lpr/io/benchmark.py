@@ -48,6 +48,10 @@ def check_benchmark_scan(
         raise ValueError(f"{where}: benchmark scan must be {expected}, got shape {scan.shape}")
     if not np.all(np.isfinite(scan)):
         raise ValueError(f"{where}: benchmark scan contains NaN/inf")
+    if scan.size and (scan[:, 3].min() < 0 or scan[:, 3].max() > 1):
+        raise ValueError(
+            f"{where}: benchmark intensity outside [0, 1] (use preprocess.to_benchmark)"
+        )
 
 
 def write_scan(
@@ -95,7 +99,7 @@ def write_sequence(
         raise ValueError(f"{folder}: positions contain NaN/inf")
     if len(scans_benchmark) != n:
         raise ValueError(f"{folder}: {len(scans_benchmark)} scans for {n} timestamps")
-    for stamp, scan in zip(stamps, scans_benchmark):
+    for stamp, scan in zip(stamps, scans_benchmark, strict=True):
         check_benchmark_scan(np.asarray(scan), f"{folder} scan {stamp}", n_points)
     xyzquat = None
     if poses is not None:
@@ -106,7 +110,7 @@ def write_sequence(
 
     lidar = folder / "LiDAR"
     lidar.mkdir(parents=True, exist_ok=True)
-    for stamp, scan in zip(stamps, scans_benchmark):
+    for stamp, scan in zip(stamps, scans_benchmark, strict=True):
         np.asarray(scan).astype("<f4").tofile(lidar / f"{stamp}.bin")
     write_trajectory(folder / "trajectory.csv", stamps, positions[:, :2])
     if xyzquat is not None:
@@ -117,14 +121,14 @@ def write_sequence(
 def write_trajectory(path: Path, timestamps_ns: np.ndarray, xy_m: np.ndarray) -> None:
     """``timestamp,x,y`` rows (integer ns, metres to the micrometre)."""
     lines = ["timestamp,x,y"]
-    lines += [f"{int(t)},{x:.6f},{y:.6f}" for t, (x, y) in zip(timestamps_ns, xy_m)]
+    lines += [f"{int(t)},{x:.6f},{y:.6f}" for t, (x, y) in zip(timestamps_ns, xy_m, strict=True)]
     Path(path).write_text("\n".join(lines) + "\n")
 
 
 def write_poses_csv(path: Path, timestamps_ns: np.ndarray, xyzquat: np.ndarray) -> None:
     """``timestamp,x,y,z,qx,qy,qz,qw`` rows (metres to the micrometre, quaternions to 1e-9)."""
     lines = ["timestamp,x,y,z,qx,qy,qz,qw"]
-    for t, row in zip(timestamps_ns, xyzquat):
+    for t, row in zip(timestamps_ns, xyzquat, strict=True):
         position = ",".join(f"{v:.6f}" for v in row[:3])
         quaternion = ",".join(f"{v:.9f}" for v in row[3:])
         lines.append(f"{int(t)},{position},{quaternion}")

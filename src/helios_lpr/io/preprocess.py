@@ -1,7 +1,9 @@
 """Benchmark preprocessing: crop at 100 m, exactly 8192 points, metres / 100, intensity to [0, 1].
 
-Follows the HeLiPR toolbox steps 3, 5 and 6 of PROTOCOL.md 1.2 (undistortion, the Livox FOV crop and
-keyframing happen before, on raw records and poses):
+Follows the HeLiPR toolbox steps 2, 3, 5 and 6 of PROTOCOL.md 1.2 (undistortion and keyframing
+happen before, on raw records and poses):
+
+- Livox only: `crop_livox_fov` (|azimuth| <= 35.2 deg, elevation in [-25, 38.6] deg);
 
 - crop: keep points with 3-D range <= ``max_range_m``;
 - target-size voxel filter: start at v = 1.001 m; while fewer than ``n_points`` voxels, v -= 0.002 m
@@ -34,6 +36,22 @@ def crop_range(points: np.ndarray, max_range_m: float = 100.0) -> np.ndarray:
     xyz = np.asarray(points[:, :3], dtype=np.float64)
     keep = np.einsum("ij,ij->i", xyz, xyz) <= max_range_m**2
     return points[keep]
+
+
+def crop_livox_fov(
+    points: np.ndarray,
+    half_azimuth_deg: float = 35.2,
+    min_elevation_deg: float = -25.0,
+    max_elevation_deg: float = 38.6,
+) -> np.ndarray:
+    """Toolbox step 2 (Livox only, ``isInFOV``): keep |atan2(y, x)| <= 35.2 deg and elevation
+    atan2(z, hypot(x, y)) in [-25, +38.6] deg. Applied to raw Avia points before
+    ``to_benchmark``."""
+    xyz = np.asarray(points[:, :3], dtype=np.float64)
+    azimuth = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
+    elevation = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    keep = (np.abs(azimuth) <= half_azimuth_deg) & (elevation >= min_elevation_deg)
+    return points[keep & (elevation <= max_elevation_deg)]
 
 
 def normalize_intensity(

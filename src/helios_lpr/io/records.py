@@ -5,10 +5,11 @@ Layouts (PROTOCOL.md 2.1 and 3):
 
 | format | bytes | fields |
 |---|---|---|
-| ouster (HeLiPR OS2-128) | 26 | x, y, z, intensity f32; t u32 (ns from scan start); reflectivity, ring, ambient u16 |
+| ouster (HeLiPR OS2-128) | 26 | x, y, z, intensity f32; t u32 ns; reflectivity, ring, ambient u16 |
 | velodyne (HeLiPR VLP-16) | 22 | x, y, z, intensity f32; ring u16; time f32 (s from scan start) |
 | avia (HeLiPR Livox Avia) | 19 | x, y, z f32; reflectivity, tag, line u8; offset_time u32 (ns) |
-| aeva25 (HeLiPR Aeva, stamps <= 1691936557946849179) | 25 | x, y, z, reflectivity, velocity f32; time_offset_ns i32; line_index u8 |
+| aeva25 (Aeva, stamp <= 1691936557946849179) | 25 | x, y, z, reflectivity, velocity f32; |
+|  |  | time_offset_ns i32; line_index u8 |
 | aeva29 (HeLiPR Aeva, later stamps) | 29 | the 25-byte layout, then intensity f32 |
 | kitti, mulran, benchmark | 16 | x, y, z, intensity f32 |
 | nclt (velodyne_sync) | 8 | x, y, z u16 (raw; metres = raw x 0.005 - 100); intensity, laser_id u8 |
@@ -83,7 +84,7 @@ _STAMP_RE = re.compile(r"^\d{19}$")
 
 
 def canonical_format(fmt: str) -> str:
-    """Lower-cased format name with aliases resolved (``Avia`` -> ``avia``, ``livox`` -> ``avia``)."""
+    """Lower-cased format name, aliases resolved (``Avia`` -> ``avia``, ``livox`` -> ``avia``)."""
     name = str(fmt).strip().lower()
     name = ALIASES.get(name, name)
     if name not in FORMATS:
@@ -100,16 +101,16 @@ def name_stamp_ns(path: str | Path) -> int | None:
 
 
 def aeva_layout_for(path: str | Path, size_bytes: int) -> str:
-    """``aeva25`` or ``aeva29`` for an Aeva file: file-name stamp first, size as the check or fallback."""
+    """``aeva25`` or ``aeva29`` for an Aeva file: name stamp first, size as check or fallback."""
     stamp = name_stamp_ns(path)
     if stamp is not None:
         layout = "aeva25" if stamp <= AEVA_LAST_25_BYTE_STAMP_NS else "aeva29"
         record = RECORD_DTYPES[layout].itemsize
         if size_bytes % record:
             raise ScanFormatError(
-                f"{path}: {size_bytes} bytes is not a whole number of {record}-byte Aeva records (layout "
-                f"from the file-name stamp {stamp} vs {AEVA_LAST_25_BYTE_STAMP_NS}; {size_bytes % record} "
-                f"bytes left over); pass fmt='aeva25' or 'aeva29' to override"
+                f"{path}: {size_bytes} bytes is not a whole number of {record}-byte Aeva records "
+                f"(layout from the file-name stamp {stamp} vs {AEVA_LAST_25_BYTE_STAMP_NS}; "
+                f"{size_bytes % record} bytes left over); pass fmt='aeva25' or 'aeva29' to override"
             )
         return layout
     fits = [name for name in ("aeva25", "aeva29") if size_bytes % RECORD_DTYPES[name].itemsize == 0]
@@ -119,8 +120,8 @@ def aeva_layout_for(path: str | Path, size_bytes: int) -> str:
         return fits[0]
     found = "fits both" if fits else "fits neither"
     raise ScanFormatError(
-        f"{path}: {size_bytes} bytes {found} the 25-byte and the 29-byte Aeva records and the name is not "
-        f"a nanosecond stamp; pass fmt='aeva25' or 'aeva29'"
+        f"{path}: {size_bytes} bytes {found} the 25-byte and the 29-byte Aeva records and the "
+        f"name is not a nanosecond stamp; pass fmt='aeva25' or 'aeva29'"
     )
 
 
@@ -146,8 +147,8 @@ def load_records(path: str | Path, fmt: str) -> np.ndarray:
     if size % dtype.itemsize:
         raise ScanFormatError(
             f"{path}: {size} bytes is not a whole number of {dtype.itemsize}-byte {layout} records "
-            f"({size // dtype.itemsize} records and {size % dtype.itemsize} bytes left over: truncated "
-            f"or another format?)"
+            f"({size // dtype.itemsize} records and {size % dtype.itemsize} bytes left over: "
+            f"truncated or another format?)"
         )
     try:
         records = np.fromfile(path, dtype=dtype, count=size // dtype.itemsize)

@@ -7,11 +7,15 @@ What each format returns (records are decoded with NumPy structured dtypes, see 
 |---|---|---|
 | ouster, velodyne | every record | intensity f32: min(I, 256) / 256 |
 | avia | every record | reflectivity u8 / 256 |
-| aeva (aeva25, aeva29) | every record | reflectivity f32: clip(R, 0, 256) / 256 (the 29-byte dB-like intensity stays in load_records) |
+| aeva (aeva25, aeva29) | every record | reflectivity f32: clip(R, 0, 256) / 256 (*) |
 | kitti | every record | reflectance, clipped to [0, 1] |
 | mulran | records with x = y = z = 0 dropped (empty slots) | intensity f32: min(I, 256) / 256 |
-| nclt | every record; metres = raw u16 x 0.005 - 100 (unsigned: up to +227.675 m), frame converted from the z-down sensor frame to x forward, y left, z up: (x, -y, -z) | intensity u8 / 256 |
-| benchmark | the stored points x 100 (must be 8192 unless ``benchmark_points=None``) | as stored, clipped to [0, 1] |
+| nclt | every record, metres = raw u16 x 0.005 - 100 (**) | intensity u8 / 256 |
+| benchmark | stored xyz x 100 (8192 unless ``benchmark_points=None``) | as stored, in [0, 1] |
+
+(*) the 29-byte layout's dB-like ``intensity`` stays available through ``load_records``.
+(**) read unsigned (up to +227.675 m; signed int16 would corrupt values above ~64 m), then turned
+from the z-down sensor frame to x forward, y left, z up: (x, -y, -z).
 
 The /256 scaling makes ``preprocess.to_benchmark(points, rng, intensity_full_scale=1.0)`` reproduce
 the toolbox's normalisation of the raw values (which treats 256 as full scale and clips above it).
@@ -63,12 +67,13 @@ def load_scan(path: str | Path, fmt: str, benchmark_points: int | None = 8192) -
             f"({benchmark_points * 16} bytes); found {len(records)} points"
         )
     points = records_to_points(records, layout)
-    finite = np.isfinite(points).all(axis=1)
-    return points if finite.all() else points[finite]
+    if np.isfinite(points).all():  # the common case: one fast reduction over the whole block
+        return points
+    return np.compress(finite_rows(points), points, axis=0)
 
 
 def records_to_points(records: np.ndarray, layout: str) -> np.ndarray:
-    """Structured records of ``layout`` -> (N, 4) float32 metres + intensity in [0, 1] (may hold NaN)."""
+    """Records of ``layout`` -> (N, 4) float32 metres + intensity in [0, 1] (may hold NaN)."""
     with np.errstate(over="ignore", invalid="ignore"):  # overflow -> inf, dropped by the caller
         return _decode(records, layout)
 
@@ -92,12 +97,23 @@ def _decode(records: np.ndarray, layout: str) -> np.ndarray:
     intensity[~np.isfinite(intensity)] = np.nan
     points[:, 3] = np.clip(intensity, 0.0, 1.0)
     if layout == "mulran":
-        points = points[np.any(points[:, :3] != 0, axis=1)]  # empty slots are stored as zeros
+        # empty slots are stored as zeros; column-wise tests beat a small-axis reduction
+        returns = (points[:, 0] != 0) | (points[:, 1] != 0) | (points[:, 2] != 0)
+        if not returns.all():
+            points = np.compress(returns, points, axis=0)
     return points
 
 
 def count_non_finite(path: str | Path, fmt: str) -> int:
-    """Number of records of a file that ``load_scan`` drops for a NaN/inf coordinate or intensity."""
+    """How many records of a file ``load_scan`` drops for a NaN/inf coordinate or intensity."""
     layout = resolve_format(path, fmt)
     points = records_to_points(load_records(path, layout), layout)
-    return int(np.count_nonzero(~np.isfinite(points).all(axis=1)))
+    return int(np.count_nonzero(~finite_rows(points)))
+
+
+def finite_rows(points: np.ndarray) -> np.ndarray:
+    """(N, C) -> (N,) bool, True where every value of the row is finite."""
+    keep = np.isfinite(points[:, 0])
+    for column in range(1, points.shape[1]):
+        keep &= np.isfinite(points[:, column])
+    return keep

@@ -61,7 +61,7 @@ def list_sequences(
 
 
 def load_location(root: str | Path, place: str, check_files: bool = True) -> Location:
-    """All sequences of ``place`` under ``root`` in global-index order; ValueError when there are none."""
+    """All sequences of ``place`` under ``root``, in global-index order; ValueError if none."""
     sequences = list_sequences(root, place, check_files)
     if not sequences:
         raise ValueError(
@@ -133,7 +133,8 @@ def _read_poses(path: Path, timestamps: np.ndarray) -> np.ndarray:
     stamps = parse_int64(path, column(path, header, body, ("timestamp",)))
     if len(stamps) != len(timestamps) or np.any(stamps != timestamps):
         raise ValueError(
-            f"{path}: timestamps differ from trajectory.csv ({len(stamps)} vs {len(timestamps)} rows)"
+            f"{path}: timestamps differ from trajectory.csv "
+            f"({len(stamps)} vs {len(timestamps)} rows)"
         )
     values = np.stack(
         [parse_float(path, column(path, header, body, (c,)), c) for c in POSE_COLUMNS], axis=1

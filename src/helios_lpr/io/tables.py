@@ -1,17 +1,21 @@
-"""Small CSV / whitespace tables: header checks, exact int64 timestamps, errors that name the file."""
+"""Small CSV / whitespace tables: header checks, exact int64 stamps, errors that name the file."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
+
+ANY_DELIMITER = "any"  # commas and/or whitespace
 
 
 def read_table(path: Path, delimiter: str | None = ",") -> tuple[list[str], np.ndarray]:
     """Read a text table -> (header cells, (R, C) array of str cells); blank lines are skipped.
 
-    ``delimiter=None`` splits on whitespace. Raises ValueError naming the file for a missing file,
-    an empty file or rows whose length differs from the header's.
+    ``delimiter=None`` splits on whitespace, ``"any"`` on commas and whitespace. Raises ValueError
+    naming the file for a missing file, an empty file or rows whose length differs from the
+    header's.
     """
     path = Path(path)
     try:
@@ -78,6 +82,8 @@ def parse_float(path: Path, cells: np.ndarray, what: str = "value") -> np.ndarra
 
 
 def _split(line: str, delimiter: str | None) -> list[str]:
+    if delimiter == ANY_DELIMITER:
+        return re.split(r"[,\s]+", line.strip())
     return [cell.strip() for cell in line.strip().split(delimiter)]
 
 

@@ -1,10 +1,10 @@
 """Global aggregation: GeM and SALAD (optimal-transport cluster assignment), NETWORK.md 4 and 11.4.
 
-Both take the flat voxel features of a batch, ``forward(feats (N, C), batch (N,) long, batch_size) ->
-(B, D)``. SALAD runs its two MLP heads on the real voxels only and pads only for the Sinkhorn solver, with
-masks and each scan's own voxel count in the marginals: padding never changes a descriptor (the authors'
-zero padding does, NETWORK.md bug 2). GeM's power, the Sinkhorn solver and the aggregation are fp32 islands
-under autocast.
+Both take the flat voxel features of a batch, ``forward(feats (N, C), batch (N,) long, batch_size)
+-> (B, D)``. SALAD runs its two MLP heads on the real voxels only and pads only for the Sinkhorn
+solver, with masks and each scan's own voxel count in the marginals: padding never changes a
+descriptor (the authors' zero padding does, NETWORK.md bug 2). GeM's power, the Sinkhorn solver and
+the aggregation are fp32 islands under autocast.
 """
 
 from __future__ import annotations
@@ -48,17 +48,19 @@ class GeM(nn.Module):
 def log_sinkhorn(scores: Tensor, counts: Tensor, clusters: int, iterations: int) -> Tensor:
     """Masked batched log-domain Sinkhorn with a dustbin row.
 
-    scores: (B, m + 1, N_max) fp32, dustbin last, finite everywhere (padded columns hold any finite value);
-    counts: (B,) real columns n_b per scan (>= 1), occupying columns [0, n_b).
-    Marginals per scan (NETWORK.md 4): log a_k = -log(m + n) for the m clusters, log a_dust =
-    log(max(n - m, 1)) - log(m + n) (n <= m is clamped to one dustbin unit, documented choice; the
-    authors' log(n - m) is undefined there), log b_i = -log(m + n) on real columns, -inf on padding.
-    Returns log P (B, m + 1, N_max) scaled by (m + n): every real column sums to exactly 1 over the
-    m + 1 rows (v is updated last); padded columns are -inf (zero mass).
+    scores: (B, m + 1, N_max) fp32, dustbin last, finite everywhere (padded columns hold any finite
+    value); counts: (B,) real columns n_b per scan (>= 1), occupying columns [0, n_b). Marginals per
+    scan (NETWORK.md 4): log a_k = -log(m + n) for the m clusters, log a_dust = log(max(n - m, 1)) -
+    log(m + n) (n <= m is clamped to one dustbin unit, documented choice; the authors' log(n - m) is
+    undefined there), log b_i = -log(m + n) on real columns, -inf on padding. Returns log P (B, m +
+    1, N_max) scaled by (m + n): every real column sums to exactly 1 over the m + 1 rows (v is
+    updated last); padded columns are -inf (zero mass).
     """
     b, rows, n_max = scores.shape
     if rows != clusters + 1:
-        raise ValueError(f"log_sinkhorn: expected {clusters + 1} rows (clusters + dustbin), got {rows}")
+        raise ValueError(
+            f"log_sinkhorn: expected {clusters + 1} rows (clusters + dustbin), got {rows}"
+        )
     n = counts.to(scores.dtype)
     norm = -torch.log(n + clusters)  # (B,)
     real = torch.arange(n_max, device=scores.device)[None, :] < counts[:, None]  # (B, N_max)
@@ -66,7 +68,9 @@ def log_sinkhorn(scores: Tensor, counts: Tensor, clusters: int, iterations: int)
     dust = torch.log(torch.clamp(n - clusters, min=1.0)) + norm  # (B,)
     log_a = torch.cat([norm[:, None].expand(b, clusters), dust[:, None]], dim=1)  # (B, m + 1)
     u = torch.zeros_like(log_a)
-    v = torch.where(real, 0.0, -math.inf).to(scores.dtype)  # -inf start keeps padding out of u's update
+    v = torch.where(real, 0.0, -math.inf).to(
+        scores.dtype
+    )  # -inf start keeps padding out of u's update
     for _ in range(iterations):
         u = log_a - torch.logsumexp(scores + v[:, None, :], dim=2)
         v = log_b - torch.logsumexp(scores + u[:, :, None], dim=1)
@@ -76,11 +80,11 @@ def log_sinkhorn(scores: Tensor, counts: Tensor, clusters: int, iterations: int)
 class SALAD(nn.Module):
     """SALAD aggregation (serizba/salad as used by HeLiOS) with masking.
 
-    Feature head C -> hidden -> cluster_dim and score head C -> hidden -> clusters (1x1 convs = per-voxel
-    Linear layers, dropout after the first layer), learnable dustbin (init 1), log-domain Sinkhorn
-    (``sinkhorn_iterations``), V = F P^T per scan, L2 per cluster, l-major flattening. token_dim > 0 adds
-    GeM -> Linear(C, hidden) -> ReLU -> Linear(hidden, token_dim), L2-normalised and placed first;
-    token_dim = 0 builds neither. The concatenation is L2-normalised.
+    Feature head C -> hidden -> cluster_dim and score head C -> hidden -> clusters (1x1 convs =
+    per-voxel Linear layers, dropout after the first layer), learnable dustbin (init 1), log-domain
+    Sinkhorn (``sinkhorn_iterations``), V = F P^T per scan, L2 per cluster, l-major flattening.
+    token_dim > 0 adds GeM -> Linear(C, hidden) -> ReLU -> Linear(hidden, token_dim), L2-normalised
+    and placed first; token_dim = 0 builds neither. The concatenation is L2-normalised.
     """
 
     def __init__(
@@ -96,16 +100,22 @@ class SALAD(nn.Module):
         super().__init__()
         if clusters < 1 or cluster_dim < 1 or token_dim < 0 or sinkhorn_iterations < 1:
             raise ValueError(
-                f"SALAD: need clusters >= 1, cluster_dim >= 1, token_dim >= 0, iterations >= 1; got "
+                f"SALAD: need clusters, cluster_dim, iterations >= 1 and token_dim >= 0; got "
                 f"({clusters}, {cluster_dim}, {token_dim}, {sinkhorn_iterations})"
             )
         self.clusters, self.cluster_dim, self.token_dim = clusters, cluster_dim, token_dim
         self.iterations = sinkhorn_iterations
         self.cluster_features = nn.Sequential(
-            nn.Linear(in_channels, hidden), nn.Dropout(dropout), nn.ReLU(), nn.Linear(hidden, cluster_dim)
+            nn.Linear(in_channels, hidden),
+            nn.Dropout(dropout),
+            nn.ReLU(),
+            nn.Linear(hidden, cluster_dim),
         )
         self.score = nn.Sequential(
-            nn.Linear(in_channels, hidden), nn.Dropout(dropout), nn.ReLU(), nn.Linear(hidden, clusters)
+            nn.Linear(in_channels, hidden),
+            nn.Dropout(dropout),
+            nn.ReLU(),
+            nn.Linear(hidden, clusters),
         )
         self.dustbin = nn.Parameter(torch.tensor(1.0))
         if token_dim:
@@ -120,16 +130,20 @@ class SALAD(nn.Module):
     def output_dim(self) -> int:
         return self.token_dim + self.clusters * self.cluster_dim
 
-    def assignment(self, feats: Tensor, batch: Tensor, batch_size: int) -> tuple[Tensor, Tensor, Tensor]:
-        """-> (P (B, m, N_max) transport plan without the dustbin, F (B, N_max, l) padded with zeros,
-        (B, N_max) mask of real columns)."""
+    def assignment(
+        self, feats: Tensor, batch: Tensor, batch_size: int
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """-> (P (B, m, N_max) transport plan without the dustbin, F (B, N_max, l) padded with
+        zeros, (B, N_max) mask of real columns)."""
         counts = segment_counts(batch, batch_size)
         require_nonempty(counts, "SALAD")
         local = self.cluster_features(feats)  # (N, l), real voxels only
         scores = self.score(feats)  # (N, m)
         with _fp32_island(feats.device):
             local_pad, mask = pad_by_batch(local.float(), batch, batch_size, 0.0)  # (B, N_max, l)
-            scores_pad, _ = pad_by_batch(scores.float(), batch, batch_size, 0.0)  # (B, N_max, m); 0 = finite
+            scores_pad, _ = pad_by_batch(
+                scores.float(), batch, batch_size, 0.0
+            )  # (B, N_max, m); 0 = finite
             b, n_max = mask.shape
             dust = self.dustbin.float().expand(b, 1, n_max)
             full = torch.cat([scores_pad.transpose(1, 2), dust], dim=1)  # (B, m + 1, N_max)
@@ -143,8 +157,12 @@ class SALAD(nn.Module):
         if self.token_features is not None:
             token = self.token_features(self.gem(feats, batch, batch_size))  # (B, e)
         with _fp32_island(feats.device):
-            v = torch.einsum("bnl,bmn->blm", local_pad, plan)  # (B, l, m): V[j, k] = sum_n F[j, n] P[k, n]
-            v = F.normalize(v, dim=1).flatten(1)  # each cluster's l-vector unit; l-major: index j m + k
+            v = torch.einsum(
+                "bnl,bmn->blm", local_pad, plan
+            )  # (B, l, m): V[j, k] = sum_n F[j, n] P[k, n]
+            v = F.normalize(v, dim=1).flatten(
+                1
+            )  # each cluster's l-vector unit; l-major: index j m + k
             if token is not None:
                 v = torch.cat([F.normalize(token.float(), dim=1), v], dim=1)  # (B, e + l m)
             return F.normalize(v, dim=1)

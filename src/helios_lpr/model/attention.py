@@ -1,14 +1,15 @@
 """Local spherical window attention (HeLiOS, NETWORK.md 3 and 11.2).
 
-Multi-head attention with head dim 16: the first floor(h/2) heads attend inside cubic windows, the others
-inside local spherical windows (theta, beta, r). Contextual relative position encoding with query, key and
-value tables. Windows are anchored at a fixed origin, so a scan's output does not depend on the other scans
-of its batch (the authors' batch-minimum origin, bug 3, does).
+Multi-head attention with head dim 16: the first floor(h/2) heads attend inside cubic windows, the
+others inside local spherical windows (theta, beta, r). Contextual relative position encoding with
+query, key and value tables. Windows are anchored at a fixed origin, so a scan's output does not
+depend on the other scans of its batch (the authors' batch-minimum origin, bug 3, does).
 
-Execution: tokens sorted by window key, windows bucketed by power-of-two capacity, one padded batched
-product per bucket with a key-padding mask. Singleton windows (most of them at 8192 points) take a direct
-path. With the value tables the probabilities are needed explicitly (value RPE is a scatter of p_ij into
-bins); without them `scaled_dot_product_attention` runs with the score bias as a float mask.
+Execution: tokens sorted by window key, windows bucketed by power-of-two capacity, one padded
+batched product per bucket with a key-padding mask. Singleton windows (most of them at 8192 points)
+take a direct path. With the value tables the probabilities are needed explicitly (value RPE is a
+scatter of p_ij into bins); without them `scaled_dot_product_attention` runs with the score bias as
+a float mask.
 """
 
 from __future__ import annotations
@@ -27,17 +28,20 @@ from helios_lpr.model.windows import (
     SphericalWindows,
     WindowBucket,
     WindowPlan,
-    Windows,
     cached_plan,
     expanded_angles,
 )
 
 AttentionMode = Literal["local_expand", "local", "full_radius"]
+# Up to this window capacity the RPE gathers each pair's table rows ((W, S, S, h, d) tensors); above
+# it, q and k are projected onto all 3 L table rows and the value encoding bins p (no S^2 d memory).
+DIRECT_RPE_MAX_WINDOW = 8
 MODES = ("local_expand", "local", "full_radius")
 
 
 class RelativePositionTables(nn.Module):
-    """Contextual RPE tables Tq, Tk (and Tv) of shape (L, 3, heads, head_dim), trunc-normal std 0.02."""
+    """Contextual RPE tables Tq, Tk (and Tv) of shape (L, 3, heads, head_dim), trunc-normal std
+    0.02."""
 
     def __init__(self, rows: int, heads: int, head_dim: int, value: bool) -> None:
         super().__init__()
@@ -57,15 +61,16 @@ class RelativePositionTables(nn.Module):
 class LocalSphericalAttention(nn.Module):
     """Half cubic, half local spherical window attention over the voxels of one level.
 
-    channels: C (a multiple of head_dim). level: number of strided convs before this module (0 at stride 2),
-    which sets the angle expansion. Windows are in metres on a grid of ``voxel_m`` voxels (1 m for HeLiOS).
-    mode: "local_expand" (paper: angles x expansion^level, r fixed), "local" (no expansion), "full_radius"
-    (SphereFormer-like wedges: the r window covers the whole range, angles not expanded).
-    relative_position: contextual RPE (query, key, value tables); value_position=False drops the value table
-    and lets `scaled_dot_product_attention` run. cubic_scale_with_stride: cubic window x stride / 2, i.e. it
-    keeps the voxel count it has at stride 2 (ablation of NETWORK.md bug 5; off reproduces the paper).
-    bucketing: "pow2" (default) or "global" (every window padded to the largest; for comparisons).
-    forward(x) -> (N, C) new features (the caller decides whether they replace or add to x.feats).
+    channels: C (a multiple of head_dim). level: number of strided convs before this module (0 at
+    stride 2), which sets the angle expansion. Windows are in metres on a grid of ``voxel_m`` voxels
+    (1 m for HeLiOS). mode: "local_expand" (paper: angles x expansion^level, r fixed), "local" (no
+    expansion), "full_radius" (SphereFormer-like wedges: the r window covers the whole range, angles
+    not expanded). relative_position: contextual RPE (query, key, value tables);
+    value_position=False drops the value table and lets `scaled_dot_product_attention` run.
+    cubic_scale_with_stride: cubic window x stride / 2, i.e. it keeps the voxel count it has at
+    stride 2 (ablation of NETWORK.md bug 5; off reproduces the paper). bucketing: "pow2" (default)
+    or "global" (every window padded to the largest; for comparisons). forward(x) -> (N, C) new
+    features (the caller decides whether they replace or add to x.feats).
     """
 
     def __init__(
@@ -91,7 +96,9 @@ class LocalSphericalAttention(nn.Module):
                 f"head_dim ({head_dim})"
             )
         if mode not in MODES:
-            raise ValueError(f"LocalSphericalAttention: mode {mode!r} not in {MODES} ('none' = no module)")
+            raise ValueError(
+                f"LocalSphericalAttention: mode {mode!r} not in {MODES} ('none' = no module)"
+            )
         if level < 0:
             raise ValueError(f"LocalSphericalAttention: level must be >= 0, got {level}")
         self.channels, self.level, self.head_dim = channels, level, head_dim
@@ -107,7 +114,9 @@ class LocalSphericalAttention(nn.Module):
         if mode == "local_expand":
             angles = expanded_angles(angles, level, expansion)
         r_units = math.inf if mode == "full_radius" else spherical_window_r_m / voxel_m
-        self.spherical_windows = SphericalWindows(float(angles[0]), float(angles[1]), float(r_units))
+        self.spherical_windows = SphericalWindows(
+            float(angles[0]), float(angles[1]), float(r_units)
+        )
 
         self.qkv = nn.Linear(channels, 3 * channels)
         self.proj = nn.Linear(channels, channels)
@@ -128,10 +137,12 @@ class LocalSphericalAttention(nn.Module):
 
     def extra_repr(self) -> str:
         w = self.spherical_windows
+        scaled = " x stride/2" if self.cubic_scale_with_stride else ""
         return (
-            f"channels={self.channels}, level={self.level}, heads={self.cubic_heads}+{self.spherical_heads}, "
-            f"mode={self.mode}, spherical=({w.theta_deg:.4g} deg, {w.beta_deg:.4g} deg, {w.r:.4g}), "
-            f"cubic={self.cubic_window_units:g}{' x stride/2' if self.cubic_scale_with_stride else ''}"
+            f"channels={self.channels}, level={self.level}, "
+            f"heads={self.cubic_heads}+{self.spherical_heads}, mode={self.mode}, "
+            f"spherical=({w.theta_deg:.4g} deg, {w.beta_deg:.4g} deg, {w.r:.4g}), "
+            f"cubic={self.cubic_window_units:g}{scaled}"
         )
 
     def plans(self, x: SparseTensor) -> tuple[WindowPlan | None, WindowPlan]:
@@ -139,7 +150,9 @@ class LocalSphericalAttention(nn.Module):
         rpe = self.relative_position
         cubic = None
         if self.cubic_heads:
-            cubic = cached_plan(x.cache, x.coords, self.cubic_windows(x.stride), self.bucketing, rpe)
+            cubic = cached_plan(
+                x.cache, x.coords, self.cubic_windows(x.stride), self.bucketing, rpe
+            )
         spherical = cached_plan(x.cache, x.coords, self.spherical_windows, self.bucketing, rpe)
         return cubic, spherical
 
@@ -153,23 +166,31 @@ class LocalSphericalAttention(nn.Module):
         if n == 0:
             return self.proj(qkv[:, :c].float())
         cubic_plan, spherical_plan = self.plans(x)
-        h, d = self.cubic_heads, self.head_dim
+        h = self.cubic_heads
         # fp32 island: scores, softmax, RPE gathers and the output projection.
         with torch.autocast(device_type=x.feats.device.type, enabled=False):
-            qkv = qkv.float().reshape(n, 3, -1, d)  # (N, 3, heads, d)
-            q, k, v = qkv[:, 0] * self.scale, qkv[:, 1], qkv[:, 2]
+            qkv = qkv.float().reshape(n, 3, -1, self.head_dim)  # (N, 3, heads, d)
             outputs = []
             if cubic_plan is not None:
-                outputs.append(window_attention(q[:, :h], k[:, :h], v[:, :h], cubic_plan, self.cubic_rpe))
-            outputs.append(window_attention(q[:, h:], k[:, h:], v[:, h:], spherical_plan, self.spherical_rpe))
-            out = torch.cat(outputs, dim=1).reshape(n, c)  # (N, C) = [cubic heads | spherical heads]
+                outputs.append(
+                    window_attention(qkv, slice(0, h), self.scale, cubic_plan, self.cubic_rpe)
+                )
+            spherical = slice(h, h + self.spherical_heads)
+            outputs.append(
+                window_attention(qkv, spherical, self.scale, spherical_plan, self.spherical_rpe)
+            )
+            out = torch.cat(outputs, dim=1).reshape(n, c)  # (N, C): [cubic heads | spherical heads]
             return F.linear(out, self.proj.weight.float(), self.proj.bias.float())
 
 
 def window_attention(
-    q: Tensor, k: Tensor, v: Tensor, plan: WindowPlan, tables: RelativePositionTables | None
+    qkv: Tensor,
+    heads: slice,
+    scale: float,
+    plan: WindowPlan,
+    tables: RelativePositionTables | None,
 ) -> Tensor:
-    """(N, h, d) pre-scaled queries, keys, values -> (N, h, d) outputs of attention inside each window."""
+    """(N, 3, H, d) fp32 q, k, v of all heads -> (N, h, d) outputs of ``heads`` in their windows."""
     flat = None
     if tables is not None:
         flat = (
@@ -177,71 +198,105 @@ def window_attention(
             tables.flat(tables.key),
             None if tables.value is None else tables.flat(tables.value),
         )
+    gathered = qkv[plan.tokens][:, :, heads]  # (sum W S, 3, h, d): one gather into window order
+    h, d = gathered.shape[2], gathered.shape[3]
     parts = []
-    for bucket in plan.buckets:
-        if bucket.tokens.shape[1] == 1:
-            out = _singleton_windows(q, k, v, bucket, flat)  # (W, h, d)
+    for bucket, (start, stop) in zip(plan.buckets, plan.spans, strict=True):
+        w, s = bucket.tokens.shape
+        block = (
+            gathered[start:stop].reshape(w, s, 3, h, d).permute(2, 0, 3, 1, 4)
+        )  # (3, W, h, S, d)
+        q, k, v = block[0] * scale, block[1], block[2]
+        if s == 1:
+            out = _singleton_windows(q, k, v, bucket, flat)  # (W, h, 1, d)
         else:
-            out = _bucket_attention(q, k, v, bucket, flat)  # (W, S, h, d)
-            out = out[bucket.valid]  # (n_valid, h, d), row-major: window, slot
-        parts.append(out)
-    return torch.cat(parts)[plan.scatter]  # back to token order
+            out = _bucket_attention(q, k, v, bucket, flat)  # (W, h, S, d)
+        parts.append(out.transpose(1, 2).reshape(w * s, h, d))  # (W S, h, d), window then slot
+    return torch.cat(parts)[plan.gather_back]  # back to token order
 
 
 def _singleton_windows(
     q: Tensor, k: Tensor, v: Tensor, bucket: WindowBucket, flat: tuple[Tensor, ...] | None
 ) -> Tensor:
-    """A window of one token: softmax over one score is 1, o_i = v_i + sum_a Tv[r_a(i, i), a].
+    """Windows of one token, (W, h, 1, d) each: softmax over one score is 1, so
+    o_i = v_i + sum_a Tv[r_a(i, i), a].
 
-    The score is still formed (cheaply) so the query, key and table gradients are exact zeros, as in the
-    general path, rather than missing.
+    r(i, i) is the zero offset, the same rows for every window. With gradients on, the score is
+    still formed (cheaply) so that query, key and table gradients are exact zeros, as in the general
+    path, rather than missing (Adam's weight decay still sees them).
     """
-    tokens = bucket.tokens[:, 0]
-    qi, ki, vi = q[tokens], k[tokens], v[tokens]  # (W, h, d)
-    score = (qi * ki).sum(-1)  # (W, h)
-    out = vi
+    rows = bucket.rpe[0, 0, 0] if flat is not None else None  # (3,) rows of the zero offset
+    out = v
+    if flat is not None and flat[2] is not None:
+        out = v + flat[2][rows].sum(0)[:, None, :]  # (W, h, 1, d) + (h, 1, d)
+    if not (torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or flat is not None)):
+        return out
+    score = (q * k).sum(-1, keepdim=True)  # (W, h, 1, 1)
     if flat is not None:
-        rows = bucket.rpe[:, 0, 0]  # (W, 3) rows of the zero offset
-        score = score + (qi * flat[0][rows].sum(1)).sum(-1) + (ki * flat[1][rows].sum(1)).sum(-1)
-        if flat[2] is not None:
-            out = out + flat[2][rows].sum(1)  # (W, h, d)
-    p = torch.softmax(score.unsqueeze(-1), dim=-1)  # (W, h, 1), exactly 1
-    return p * out
+        tq, tk = flat[0][rows].sum(0)[:, None, :], flat[1][rows].sum(0)[:, None, :]  # (h, 1, d)
+        score = score + (q * tq).sum(-1, keepdim=True) + (k * tk).sum(-1, keepdim=True)
+    return torch.softmax(score, dim=-1) * out  # the softmax is exactly 1
 
 
 def _bucket_attention(
     q: Tensor, k: Tensor, v: Tensor, bucket: WindowBucket, flat: tuple[Tensor, ...] | None
 ) -> Tensor:
-    """Padded attention over a bucket of windows with capacity S -> (W, S, h, d)."""
-    w, s = bucket.tokens.shape
-    qb = q[bucket.tokens].transpose(1, 2)  # (W, h, S, d)
-    kb = k[bucket.tokens].transpose(1, 2)
-    vb = v[bucket.tokens].transpose(1, 2)
-    h = qb.shape[1]
+    """Padded attention over a bucket of windows: (W, h, S, d) q, k, v -> (W, h, S, d)."""
+    qb, kb, vb = q, k, v
     key_mask = bucket.valid[:, None, None, :]  # (W, 1, 1, S); every window has a real key
     if flat is None:
         out = F.scaled_dot_product_attention(qb, kb, vb, attn_mask=key_mask, scale=1.0)
-        return out.transpose(1, 2)
+        return out
 
-    rows = bucket.rpe.reshape(w, 1, s, s * 3).expand(w, h, s, s * 3)  # (W, h, i, j*3)
-    rows_t = bucket.rpe.transpose(1, 2).reshape(w, 1, s, s * 3).expand(w, h, s, s * 3)  # (W, h, j, i*3)
-    # q_i . Tq[r(i, j)] and k_j . Tk[r(i, j)]: project onto all table rows once, then gather.
-    q_table = torch.einsum("whsd,lhd->whsl", qb, flat[0])  # (W, h, S, 3L)
-    k_table = torch.einsum("whsd,lhd->whsl", kb, flat[1])
-    bias_q = q_table.gather(-1, rows).reshape(w, h, s, s, 3).sum(-1)  # (W, h, i, j)
-    bias_k = k_table.gather(-1, rows_t).reshape(w, h, s, s, 3).sum(-1).transpose(-1, -2)  # (W, h, i, j)
-    bias = bias_q + bias_k
+    if qb.shape[2] <= DIRECT_RPE_MAX_WINDOW:
+        return _small_windows_rpe(qb, kb, vb, key_mask, bucket.rpe, flat)
+    return _large_windows_rpe(qb, kb, vb, key_mask, bucket.rpe, flat)
+
+
+def _small_windows_rpe(
+    qb: Tensor, kb: Tensor, vb: Tensor, key_mask: Tensor, rpe: Tensor, flat: tuple[Tensor, ...]
+) -> Tensor:
+    """RPE by gathering each pair's table rows: (W, S, S, h, d) per table, cheap for small S."""
+
+    def pair_rows(table: Tensor) -> Tensor:
+        return table[rpe].sum(3).permute(0, 3, 1, 2, 4)  # (W, S, S, 3, h, d) -> (W, h, i, j, d)
+
+    bias = (qb.unsqueeze(3) * pair_rows(flat[0])).sum(-1)  # q_i . Tq[r(i, j)]: (W, h, i, j)
+    bias = bias + (kb.unsqueeze(2) * pair_rows(flat[1])).sum(-1)  # k_j . Tk[r(i, j)]
     if flat[2] is None:
         mask = bias.masked_fill(~key_mask, -math.inf)
         out = F.scaled_dot_product_attention(qb, kb, vb, attn_mask=mask, scale=1.0)
-        return out.transpose(1, 2)
+        return out
+    scores = (qb @ kb.transpose(-1, -2) + bias).masked_fill(~key_mask, -math.inf)  # (W, h, S, S)
+    p = torch.softmax(scores, dim=-1)
+    out = p @ vb + (p.unsqueeze(-1) * pair_rows(flat[2])).sum(3)  # sum_j p_ij (v_j + Tv[r(i, j)])
+    return out  # (W, h, S, d)
+
+
+def _large_windows_rpe(
+    qb: Tensor, kb: Tensor, vb: Tensor, key_mask: Tensor, rpe: Tensor, flat: tuple[Tensor, ...]
+) -> Tensor:
+    """RPE by projecting q and k onto all 3L table rows once, then gathering (W, h, S, S) biases."""
+    w, h, s, _ = qb.shape
+    rows = rpe.reshape(w, 1, s, s * 3).expand(w, h, s, s * 3)  # (W, h, i, j*3)
+    rows_t = rpe.transpose(1, 2).reshape(w, 1, s, s * 3).expand(w, h, s, s * 3)  # (W, h, j, i*3)
+    q_table = torch.einsum("whsd,lhd->whsl", qb, flat[0])  # (W, h, S, 3L)
+    k_table = torch.einsum("whsd,lhd->whsl", kb, flat[1])
+    bias = q_table.gather(-1, rows).reshape(w, h, s, s, 3).sum(-1)  # (W, h, i, j)
+    bias_k = k_table.gather(-1, rows_t).reshape(w, h, s, s, 3).sum(-1)  # (W, h, j, i)
+    bias = bias + bias_k.transpose(-1, -2)
+    if flat[2] is None:
+        mask = bias.masked_fill(~key_mask, -math.inf)
+        out = F.scaled_dot_product_attention(qb, kb, vb, attn_mask=mask, scale=1.0)
+        return out
 
     scores = (qb @ kb.transpose(-1, -2) + bias).masked_fill(~key_mask, -math.inf)  # (W, h, S, S)
     p = torch.softmax(scores, dim=-1)
     out = p @ vb  # (W, h, S, d)
-    # value RPE: sum_j p_ij Tv[r(i, j)] = sum_l (sum_{j: r(i,j)=l} p_ij) Tv[l]; bin p, then one product.
+    # value RPE: sum_j p_ij Tv[r(i, j)] = sum_l (sum_{j: r(i, j) = l} p_ij) Tv[l]: bin p, then one
+    # product; no (W, h, S, S, d) tensor.
     binned = torch.zeros(w, h, s, flat[2].shape[0], dtype=p.dtype, device=p.device)
     src = p.unsqueeze(-1).expand(w, h, s, s, 3).reshape(w, h, s, s * 3)
     binned = binned.scatter_add(-1, rows, src)  # (W, h, S, 3L)
     out = out + torch.einsum("whsl,lhd->whsd", binned, flat[2])
-    return out.transpose(1, 2)  # (W, S, h, d)
+    return out  # (W, h, S, d)

@@ -36,6 +36,9 @@ MODELS: dict[str, Callable[..., nn.Module]] = {  # name -> constructor(**overrid
     # Baselines of Table I (issue 8, PROTOCOL.md 5), helios_lpr/model/baselines/.
     "minkloc3dv2": _lazy("helios_lpr.model.baselines.minkloc3dv2", "build_minkloc3dv2"),
     "pointnetvlad": _lazy("helios_lpr.model.baselines.pointnetvlad", "PointNetVLAD"),
+    "logg3d": _lazy("helios_lpr.model.baselines.logg3d", "LoGG3DNet"),
+    "casspr": _lazy("helios_lpr.model.baselines.casspr", "CASSPR"),
+    "crossloc3d": _lazy("helios_lpr.model.baselines.crossloc3d", "CrossLoc3D"),
 }
 
 # Short names of the paper's (m, l, e) triple, accepted as overrides of the HeLiOS presets.

@@ -1,7 +1,7 @@
 """Per-scan reductions over the rows of a flat (N, ...) tensor, grouped by batch index.
 
-All reductions go through `pad_by_batch` (a gather into [B, N_max, ...] plus a mask) instead of atomics-based
-`index_add`, so reruns are bit-identical on every device.
+All reductions go through `pad_by_batch` (a gather into [B, N_max, ...] plus a mask) instead of
+atomics-based `index_add`, so reruns are bit-identical on every device.
 """
 
 from __future__ import annotations

@@ -35,10 +35,10 @@ _MAX_BATCH = 1 << 15
 _COORD_LIMIT = _AXIS_OFFSET - 1024
 
 ALGORITHMS = ("auto", "gemm", "grouped", "naive")
-# "auto" uses one big GEMM where the gathered matrix is small (the k5 stem on 1 input channel, coarse levels)
-# and the grouped pairs elsewhere; thresholds from benchmarks/inference.py on a 2-core CPU.
-_AUTO_GEMM_MAX_CHANNELS = 1
-_AUTO_GEMM_MAX_ROWS = 512
+# "auto" uses one dense GEMM for few input channels (the k5 stem on the constant feature) or dense tables
+# (most neighbours present) and the grouped pairs elsewhere; measured with benchmarks/inference.py.
+_AUTO_GEMM_MAX_CHANNELS = 4
+_AUTO_GEMM_MIN_DENSITY = 0.6
 
 
 @dataclass
@@ -138,14 +138,41 @@ def cube_offsets(kernel_size: int) -> torch.Tensor:
     return grid.reshape(-1, 3)
 
 
+# A dense lookup grid over the batch's bounding box replaces the sorted-key search when it has at most
+# this many cells (int32, 32 MB): one gather per query instead of a binary search.
+_DENSE_GRID_MAX_CELLS = 1 << 23
+
+
+def _dense_grid_neighbours(x: SparseTensor, offsets: torch.Tensor) -> torch.Tensor | None:
+    """(N, K) rows at coord + offset through a dense grid, or None when the grid would be too large."""
+    reach = int(offsets.abs().max())
+    xyz = x.coords[:, 1:]
+    low = xyz.min(dim=0).values - reach  # multiples of the stride, like every coordinate
+    dims = (xyz.max(dim=0).values + reach - low) // x.stride + 1  # (3,) cells per axis, padded by reach
+    cells = x.batch_size * int(dims.prod())
+    if cells > _DENSE_GRID_MAX_CELLS:
+        return None
+    cell = (xyz - low) // x.stride  # (N, 3)
+    linear = ((x.coords[:, 0] * dims[0] + cell[:, 0]) * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    n = x.coords.shape[0]
+    grid = torch.full((cells,), n, dtype=torch.int32, device=x.coords.device)
+    grid[linear] = torch.arange(n, dtype=torch.int32, device=x.coords.device)
+    step = offsets // x.stride  # (K, 3)
+    delta = (step[:, 0] * dims[1] + step[:, 1]) * dims[2] + step[:, 2]  # (K,) linear offsets
+    return grid[linear[:, None] + delta[None, :]].to(torch.int64)  # (N, K); padding keeps it in-slab
+
+
 def submanifold_map(x: SparseTensor, kernel_size: int) -> torch.Tensor:
     """(N, k^3) neighbour table of a stride-preserving conv: input row at coord_i + delta x stride."""
     name = f"subm{kernel_size}"
     if name not in x.cache:
         offsets = cube_offsets(kernel_size).to(x.coords.device) * x.stride  # (K, 3)
-        keys = coords_to_keys(x.coords)  # (N,)
-        queries = keys[:, None] + _offset_keys(offsets)[None, :]  # (N, K)
-        x.cache[name] = _lookup(x, queries)
+        table = _dense_grid_neighbours(x, offsets) if x.coords.shape[0] else None
+        if table is None:  # sorted keys + searchsorted
+            keys = coords_to_keys(x.coords)  # (N,)
+            queries = keys[:, None] + _offset_keys(offsets)[None, :]  # (N, K)
+            table = _lookup(x, queries)
+        x.cache[name] = table
     return x.cache[name]
 
 
@@ -175,8 +202,17 @@ def down_map(x: SparseTensor) -> DownMap:
     return x.cache["down"]
 
 
-def up_map(coarse: SparseTensor, fine: SparseTensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(parent row in coarse, offset index) of every fine voxel, for the transposed conv."""
+def up_map(coarse: SparseTensor, fine: SparseTensor) -> torch.Tensor:
+    """(N_fine, 8) table of the transposed conv: row i holds the parent of fine voxel i at its offset."""
+    parent, offset = _parents_in(coarse, fine)
+    n_coarse = coarse.coords.shape[0]
+    nbr = torch.full((fine.coords.shape[0], 8), n_coarse, dtype=torch.int64, device=parent.device)
+    nbr[torch.arange(parent.numel(), device=parent.device), offset] = parent
+    return nbr
+
+
+def _parents_in(coarse: SparseTensor, fine: SparseTensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(parent row in coarse, offset index) of every fine voxel."""
     if coarse.stride != 2 * fine.stride:
         raise ValueError(f"transposed conv needs stride {2 * fine.stride}, got {coarse.stride}")
     dmap = down_map(fine)
@@ -213,7 +249,7 @@ class _GatherGemm(torch.autograd.Function):
         w2d = weight.reshape(k * c_in, c_out)
         out = feats.new_empty(n_out, c_out)
         for rows in _row_chunks(n_out, k * c_in):
-            cols = padded[nbr[rows].reshape(-1)].view(-1, k * c_in)  # (n, K C_in)
+            cols = padded.index_select(0, nbr[rows].reshape(-1)).view(-1, k * c_in)  # (n, K C_in)
             torch.mm(cols, w2d, out=out[rows])
         ctx.save_for_backward(feats, weight, nbr)
         return out
@@ -234,7 +270,7 @@ class _GatherGemm(torch.autograd.Function):
         for rows in _row_chunks(n_out, k * c_in):
             index = nbr[rows].reshape(-1)
             if grad_weight is not None:
-                cols = padded[index].view(-1, k * c_in)  # (n, K C_in)
+                cols = padded.index_select(0, index).view(-1, k * c_in)  # (n, K C_in)
                 grad_weight.addmm_(cols.t(), grad_out[rows])
             if grad_padded is not None:
                 grad_cols = torch.mm(grad_out[rows], w2d.t()).view(-1, c_in)  # (n K, C_in)
@@ -310,8 +346,12 @@ def apply_kernel_map(
     ``pairs`` (from ``_pairs``) may be passed in to reuse a cached conversion for "grouped".
     """
     if algorithm == "auto":
-        small = feats.shape[1] <= _AUTO_GEMM_MAX_CHANNELS or nbr.shape[0] <= _AUTO_GEMM_MAX_ROWS
-        algorithm = "gemm" if small else "grouped"
+        if feats.shape[1] <= _AUTO_GEMM_MAX_CHANNELS:
+            algorithm = "gemm"
+        else:
+            pairs = _pairs(nbr, feats.shape[0]) if pairs is None else pairs
+            dense = pairs[0].numel() >= _AUTO_GEMM_MIN_DENSITY * nbr.numel()
+            algorithm = "gemm" if dense else "grouped"
     if algorithm == "gemm":
         return _GatherGemm.apply(feats, weight, nbr)
     if algorithm == "grouped":
@@ -323,7 +363,7 @@ def apply_kernel_map(
         for k in range(nbr.shape[1]):
             out_rows = (nbr[:, k] < n_in).nonzero().squeeze(1)
             if out_rows.numel():
-                out = out.index_add(0, out_rows, feats[nbr[out_rows, k]] @ weight[k])
+                out = out.index_add(0, out_rows, feats.index_select(0, nbr[out_rows, k]) @ weight[k])
         return out
     raise ValueError(f"unknown sparse conv algorithm {algorithm!r}; choose one of {ALGORITHMS}")
 
@@ -397,23 +437,28 @@ class SparseConvTranspose(nn.Module):
     """k2 s2 transposed conv from stride 2s back onto the existing voxels of a stride-s tensor.
 
     Every fine voxel receives its parent's features through the weight of its offset (ME's transposed conv
-    with ``expand_coordinates=False``): one GEMM at the coarse level, then one gather.
+    with ``expand_coordinates=False``), so the sums are exact and no new voxels appear.
     """
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
         self.in_channels, self.out_channels = in_channels, out_channels
+        self.algorithm = "auto"
         self.weight = nn.Parameter(torch.empty(8, in_channels, out_channels))  # (K, C_in, C_out)
         bound = 1.0 / math.sqrt(out_channels * 8)  # ME's default init for transposed convs
         with torch.no_grad():
             self.weight.uniform_(-bound, bound)
 
     def forward(self, coarse: SparseTensor, fine: SparseTensor) -> SparseTensor:
-        parent, offset = up_map(coarse, fine)
-        per_offset = coarse.feats @ self.weight.permute(1, 0, 2).reshape(self.in_channels, -1)
-        per_offset = per_offset.view(-1, self.out_channels)  # (Np 8, C_out), row = parent 8 + offset
-        feats = per_offset.index_select(0, parent * 8 + offset)  # (N_fine, C_out)
+        if coarse.feats.shape[1] != self.in_channels:
+            raise ValueError(f"expected {self.in_channels} input channels, got {coarse.feats.shape[1]}")
+        nbr = up_map(coarse, fine)
+        pairs = _pairs(nbr, coarse.coords.shape[0]) if self.algorithm in ("auto", "grouped") else None
+        feats = apply_kernel_map(coarse.feats, self.weight, nbr, self.algorithm, pairs=pairs)
         return SparseTensor(fine.coords, feats, fine.stride, fine.batch_size, fine.cache)
+
+    def extra_repr(self) -> str:
+        return f"{self.in_channels}, {self.out_channels}, algorithm={self.algorithm!r}"
 
 
 class SparseBatchNorm(nn.BatchNorm1d):
@@ -456,9 +501,9 @@ class SparseECA(nn.Module):
 
 
 def set_conv_algorithm(module: nn.Module, algorithm: str) -> None:
-    """Switch every SparseConv inside ``module`` to ``algorithm`` (one of ``ALGORITHMS``)."""
+    """Switch every SparseConv and SparseConvTranspose inside ``module`` to ``algorithm`` (one of ``ALGORITHMS``)."""
     if algorithm not in ALGORITHMS:
         raise ValueError(f"unknown sparse conv algorithm {algorithm!r}; choose one of {ALGORITHMS}")
     for m in module.modules():
-        if isinstance(m, SparseConv):
+        if isinstance(m, (SparseConv, SparseConvTranspose)):
             m.algorithm = algorithm

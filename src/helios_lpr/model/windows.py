@@ -1,11 +1,14 @@
-"""Window keys, spherical coordinates and relative-position indices of the local spherical transformer.
+"""Window keys, spherical coordinates and relative-position indices of the local spherical
+transformer.
 
-NETWORK.md 3.2-3.5 and 11.2, with the fixes of section 10: windows are anchored at a fixed origin (cubic at
-voxel coordinate 0, spherical at (0 deg, 0 deg, 0)), theta wraps at 360 deg, RPE bins are clamped in both
-branches. Everything here works on integer voxel coordinates; nothing needs gradients.
+NETWORK.md 3.2-3.5 and 11.2, with the fixes of section 10: windows are anchored at a fixed origin
+(cubic at voxel coordinate 0, spherical at (0 deg, 0 deg, 0)), theta wraps at 360 deg, RPE bins are
+clamped in both branches. Everything here works on integer voxel coordinates; nothing needs
+gradients.
 
-A `WindowPlan` groups the tokens of one level into windows and the windows into power-of-two size buckets,
-so the attention can run as a handful of padded batched products. Plans are cached in `SparseTensor.cache`.
+A `WindowPlan` groups the tokens of one level into windows and the windows into power-of-two size
+buckets, so the attention can run as a handful of padded batched products. Plans are cached in
+`SparseTensor.cache`.
 """
 
 from __future__ import annotations
@@ -27,8 +30,8 @@ Bucketing = Literal["pow2", "global"]
 def spherical_coords(xyz: Tensor) -> Tensor:
     """(N, 3) voxel coordinates (sensor at the origin) -> (N, 3) float64 [theta_deg, beta_deg, r].
 
-    theta = atan2(y, x) + 180 deg wrapped into [0, 360) (the cut is the -x axis); beta = polar angle from +z
-    in [0, 180]; r in the units of ``xyz``.
+    theta = atan2(y, x) + 180 deg wrapped into [0, 360) (the cut is the -x axis); beta = polar angle
+    from +z in [0, 180]; r in the units of ``xyz``.
     """
     p = xyz.to(torch.float64)
     x, y, z = p.unbind(1)
@@ -40,7 +43,7 @@ def spherical_coords(xyz: Tensor) -> Tensor:
 
 
 def window_indices(values: Tensor, size: tuple[float, float, float]) -> Tensor:
-    """(N, 3) positions -> (N, 3) int64 window index floor(p / w) per axis (origin 0; w = inf -> 0)."""
+    """(N, 3) positions -> (N, 3) int64 window index floor(p / w) per axis (origin 0; inf -> 0)."""
     w = torch.tensor(size, dtype=torch.float64, device=values.device)
     return torch.floor(values.to(torch.float64) / w).to(torch.int64)
 
@@ -48,7 +51,8 @@ def window_indices(values: Tensor, size: tuple[float, float, float]) -> Tensor:
 def rpe_quant(values: Tensor, size: tuple[float, ...]) -> Tensor:
     """(N, k) positions -> (N, k) int64 bin of each position inside its window, in [0, 23].
 
-    quant = floor((p mod w) / (w / 24)); the clamp catches (p mod w) / (w / 24) rounding to 24 (bug 12).
+    quant = floor((p mod w) / (w / 24)); the clamp catches (p mod w) / (w / 24) rounding to 24 (bug
+    12).
     """
     w = torch.tensor(size, dtype=torch.float64, device=values.device)
     offset = torch.remainder(values.to(torch.float64), w)
@@ -58,10 +62,10 @@ def rpe_quant(values: Tensor, size: tuple[float, ...]) -> Tensor:
 def radial_rpe_index(dr: Tensor, step: float = RADIAL_RPE_STEP) -> Tensor:
     """Delta r = r_i - r_j (query minus key) -> int64 table row in [0, 47], exponential bins.
 
-    For |dr| / a = x in [2^n - 2, 2^(n+1) - 2): bin k = 2n - 2, plus 1 if x >= 3 * 2^(n-1) - 2 (bin widths
-    a, a, 2a, 2a, 4a, ...). Row 24 + k for dr >= 0, 23 - k for dr < 0, clamped to the table.
-    frexp gives n exactly: x + 2 = mantissa * 2^e with mantissa in [0.5, 1), so n = e - 1 and the upper
-    half of the octave is mantissa >= 0.75.
+    For |dr| / a = x in [2^n - 2, 2^(n+1) - 2): bin k = 2n - 2, plus 1 if x >= 3 * 2^(n-1) - 2 (bin
+    widths a, a, 2a, 2a, 4a, ...). Row 24 + k for dr >= 0, 23 - k for dr < 0, clamped to the table.
+    frexp gives n exactly: x + 2 = mantissa * 2^e with mantissa in [0.5, 1), so n = e - 1 and the
+    upper half of the octave is mantissa >= 0.75.
     """
     x = dr.abs().to(torch.float64) / step
     mantissa, exponent = torch.frexp(x + 2.0)
@@ -71,7 +75,7 @@ def radial_rpe_index(dr: Tensor, step: float = RADIAL_RPE_STEP) -> Tensor:
 
 
 def linear_window_key(batch: Tensor, indices: Tensor) -> Tensor:
-    """(N,) batch and (N, k) int64 window indices -> (N,) int64 key, injective per (batch, window)."""
+    """(N,) batch, (N, k) int64 window indices -> (N,) int64 key, injective per (batch, window)."""
     key = torch.zeros_like(batch)
     extent_total = 1
     for column in [batch, *indices.unbind(1)]:
@@ -92,8 +96,8 @@ class WindowBucket:
     """Windows whose padded capacity is S tokens.
 
     tokens: (W, S) int64 token rows; padded slots repeat the window's first token (finite values).
-    valid: (W, S) bool, False on padded slots (the key-padding mask).
-    rpe: (W, S, S, 3) int64 flat table rows a * L + r_a(i, j) for query i, key j (None until requested).
+    valid: (W, S) bool, False on padded slots (the key-padding mask). rpe: (W, S, S, 3) int64 flat
+    table rows a * L + r_a(i, j) for query i, key j (None until requested).
     """
 
     tokens: Tensor
@@ -105,13 +109,17 @@ class WindowBucket:
 class WindowPlan:
     """One window partition of the tokens of one level.
 
-    buckets: size buckets (ascending capacity). scatter: (N,) rows of each token in the concatenation of
-    ``bucket_output[bucket.valid]`` over buckets. window_sizes: (num_windows,) tokens per window.
-    coords: the coordinate tensor the plan was built for (identity-checked by the cache).
+    buckets: size buckets (ascending capacity). tokens: (sum W S,) the buckets' token tables
+    flattened and concatenated (one gather brings a level's features into window order); spans:
+    (start, stop) of each bucket in it. gather_back: (N,) position of each token's valid slot in it
+    (one gather brings the outputs back). window_sizes: (num_windows,) tokens per window. coords: the
+    coordinate tensor the plan was built for (identity-checked by the cache).
     """
 
     buckets: list[WindowBucket]
-    scatter: Tensor
+    tokens: Tensor
+    spans: list[tuple[int, int]]
+    gather_back: Tensor
     window_sizes: Tensor
     coords: Tensor
     rpe_rows: int = 0
@@ -126,8 +134,8 @@ class WindowPlan:
 def group_windows(key: Tensor, coords: Tensor, bucketing: Bucketing = "pow2") -> WindowPlan:
     """(N,) window keys -> WindowPlan: unique/inverse, stable sort, bucket by capacity.
 
-    "pow2": capacity = next power of two >= window size; "global": every window padded to the largest one
-    (the reference the benchmark compares against).
+    "pow2": capacity = next power of two >= window size; "global": every window padded to the
+    largest one (the reference the benchmark compares against).
     """
     n = key.shape[0]
     device = key.device
@@ -141,7 +149,9 @@ def group_windows(key: Tensor, coords: Tensor, bucketing: Bucketing = "pow2") ->
     elif bucketing == "global":
         capacity = torch.full_like(counts, int(counts.max()))
     else:
-        raise ValueError(f"helios_lpr.model.windows: unknown bucketing {bucketing!r} (pow2 | global)")
+        raise ValueError(
+            f"helios_lpr.model.windows: unknown bucketing {bucketing!r} (pow2 | global)"
+        )
 
     buckets: list[WindowBucket] = []
     rank = torch.empty_like(counts)
@@ -150,20 +160,26 @@ def group_windows(key: Tensor, coords: Tensor, bucketing: Bucketing = "pow2") ->
         rank[windows] = torch.arange(windows.shape[0], device=device)
         member = capacity[window_of_sorted] == s
         rows, cols = rank[window_of_sorted[member]], slot[member]
-        tokens = order[start[windows]].unsqueeze(1).repeat(1, s)  # (W, S) padded with the first token
+        # (W, S) token rows, padded slots repeat the window's first token
+        tokens = order[start[windows]].unsqueeze(1).repeat(1, s)
         tokens[rows, cols] = order[member]
         valid = torch.zeros(windows.shape[0], s, dtype=torch.bool, device=device)
         valid[rows, cols] = True
         buckets.append(WindowBucket(tokens, valid))
 
-    concatenated = torch.cat([b.tokens[b.valid] for b in buckets])  # row-major: window, then slot
-    scatter = torch.empty_like(concatenated)
-    scatter[concatenated] = torch.arange(n, device=device)
-    return WindowPlan(buckets, scatter, counts, coords)
+    spans, gather_back, offset = [], torch.empty(n, dtype=torch.int64, device=device), 0
+    for bucket in buckets:
+        size = bucket.tokens.numel()
+        valid = bucket.valid.reshape(-1)
+        gather_back[bucket.tokens.reshape(-1)[valid]] = offset + torch.nonzero(valid).squeeze(1)
+        spans.append((offset, offset + size))
+        offset += size
+    flat_tokens = torch.cat([b.tokens.reshape(-1) for b in buckets])
+    return WindowPlan(buckets, flat_tokens, spans, gather_back, counts, coords)
 
 
 def _separable_rpe(quant: Tensor, tokens: Tensor) -> Tensor:
-    """(N, k) bins, (W, S) tokens -> (W, S, S, k) relative rows quant_i - quant_j + 23 (in [0, 46])."""
+    """(N, k) bins, (W, S) tokens -> (W, S, S, k) rows quant_i - quant_j + 23 in [0, 46]."""
     q = quant[tokens]  # (W, S, k)
     return q.unsqueeze(2) - q.unsqueeze(1) + (RPE_BINS - 1)
 
@@ -200,7 +216,8 @@ class CubicWindows:
 
 @dataclass(frozen=True)
 class SphericalWindows:
-    """Spherical windows (theta_deg, beta_deg, r units) anchored at (0, 0, 0); r = inf: full-radius wedges."""
+    """Spherical windows (theta_deg, beta_deg, r units) anchored at (0, 0, 0); r = inf: full-radius
+    wedges."""
 
     theta_deg: float
     beta_deg: float
@@ -216,17 +233,23 @@ class SphericalWindows:
 
     def plan(self, coords: Tensor, bucketing: Bucketing) -> WindowPlan:
         sph = spherical_coords(coords[:, 1:])
-        key = linear_window_key(coords[:, 0], window_indices(sph, (self.theta_deg, self.beta_deg, self.r)))
+        key = linear_window_key(
+            coords[:, 0], window_indices(sph, (self.theta_deg, self.beta_deg, self.r))
+        )
         return group_windows(key, coords, bucketing)
 
     def add_rpe(self, plan: WindowPlan) -> None:
         sph = spherical_coords(plan.coords[:, 1:])
-        quant = rpe_quant(sph[:, :2], (self.theta_deg, self.beta_deg))  # angles: bins inside the window
+        quant = rpe_quant(
+            sph[:, :2], (self.theta_deg, self.beta_deg)
+        )  # angles: bins inside the window
         r = sph[:, 2]
         for bucket in plan.buckets:
             angular = _separable_rpe(quant, bucket.tokens)  # (W, S, S, 2)
             rt = r[bucket.tokens]  # (W, S)
-            radial = radial_rpe_index(rt.unsqueeze(2) - rt.unsqueeze(1), self.radial_step)  # (W, S, S)
+            radial = radial_rpe_index(
+                rt.unsqueeze(2) - rt.unsqueeze(1), self.radial_step
+            )  # (W, S, S)
             rpe = torch.cat([angular, radial.unsqueeze(-1)], dim=-1)  # (W, S, S, 3)
             bucket.rpe = _flatten_rows(rpe, SPHERICAL_TABLE_ROWS)
 
@@ -253,7 +276,9 @@ def cached_plan(
     return plan
 
 
-def expanded_angles(angles_deg: tuple[float, float], level: int, expansion: float) -> tuple[float, float]:
+def expanded_angles(
+    angles_deg: tuple[float, float], level: int, expansion: float
+) -> tuple[float, float]:
     """Spherical window angles at ``level``: x expansion^level (r is never expanded)."""
     factor = expansion**level
     return (angles_deg[0] * factor, angles_deg[1] * factor)

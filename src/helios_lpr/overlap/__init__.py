@@ -1,4 +1,5 @@
-"""Overlap (Eq. 3), the overlap matrix of a location, its storage, and overlap-/distance-based mining."""
+"""Overlap (Eq. 3), the overlap matrix of a location, its storage, and overlap-/distance-based
+mining."""
 
 from __future__ import annotations
 

@@ -1,19 +1,19 @@
-"""The overlap matrix of one location in the benchmark's global order (PROTOCOL.md 1.4, NETWORK.md 5).
+"""The overlap matrix of one location in the benchmark's global order (PROTOCOL.md 1.4, NETWORK 5).
 
 Steps (the cost grows with the number of pairs inside the gate, not with N^2):
-  1. poses -> world positions; candidate pairs = pose translations within ``gate_m`` in 2-D (KD-tree over
-     positions; farther pairs are 0 without computing, the authors' 200 m = 2 x max range gate);
+  1. poses -> world positions; candidate pairs = pose translations within ``gate_m`` in 2-D (a
+     KD-tree over positions; farther pairs are 0 without computing: the authors' 200 m gate);
   2. every scan is read, moved to the world frame and voxelised once;
-  3. for each scan t (the "destination"): one KD-tree over its centroids, built once, and one vectorised
-     query with the centroids of all its candidate partners, pre-filtered by a dilated occupancy grid of t
-     (a point outside every 3x3x3 block of tau-sized cells around t's centroids cannot be within tau);
-     this gives the directed counts m(s -> t) for all partners s at once;
-  4. Eq. 3 per pair from m(s -> t), m(t -> s) and the voxelised sizes, written to (s, t) and (t, s).
-Destinations are processed in chunks by a thread pool (cKDTree queries release the GIL), so memory is the
-voxelised clouds plus one chunk of queries.
+  3. for each scan t (the "destination"): one KD-tree over its centroids, built once, and one
+     vectorised query with the centroids of all its candidate partners, pre-filtered by a dilated
+     occupancy grid of t (a point outside every 3x3x3 block of tau-sized cells around t's
+     centroids cannot be within tau); this gives the counts m(s -> t) for all partners s at once;
+  4. Eq. 3 per pair from m(s -> t), m(t -> s) and the voxelised sizes, written to (s, t), (t, s).
+Destinations are processed in chunks by a thread pool (cKDTree queries release the GIL), so memory
+is the voxelised clouds plus one chunk of queries.
 
-Row shards (``shard=(i, n)``) compute rows ``[i N / n, (i + 1) N / n)`` (every column) and can run on
-different machines; ``merge_shards`` adds them back together.
+Row shards (``shard=(i, n)``) compute rows ``[i N / n, (i + 1) N / n)`` (every column) and can run
+on different machines; ``merge_shards`` adds them back together.
 """
 
 from __future__ import annotations
@@ -36,11 +36,12 @@ ScanLoader = Callable[[Path], np.ndarray]
 
 @dataclass
 class OverlapMatrix:
-    """Overlaps of one location: ``matrix[query, database]`` (CSR float32, zeros not stored, diagonal 1).
+    """Overlaps of one location: ``matrix[query, database]`` (CSR float32, no zeros, diagonal 1).
 
     names: folder names in global order; counts: scans per folder (rows of folder s start at
-    ``offsets[s]``). ``shard = (i, n)`` when only the rows of shard i of n are filled ((0, 1) = complete).
-    voxel_m / tau_m / gate_m record how it was computed (NaN when unknown, e.g. read from benchmark text).
+    ``offsets[s]``). ``shard = (i, n)`` when only the rows of shard i of n are filled ((0, 1) =
+    complete). voxel_m / tau_m / gate_m record how it was computed (NaN when unknown, e.g. read from
+    benchmark text).
     """
 
     matrix: sp.csr_matrix
@@ -82,7 +83,8 @@ class OverlapMatrix:
 
 
 def shard_rows(n: int, shard: tuple[int, int]) -> tuple[int, int]:
-    """Row range ``[start, stop)`` of shard ``i`` of ``k`` (0 <= i < k): contiguous, sizes differ by <= 1."""
+    """Row range ``[start, stop)`` of shard ``i`` of ``k`` (0 <= i < k): contiguous, sizes differ by
+    <= 1."""
     i, k = shard
     if not (k >= 1 and 0 <= i < k):
         raise ValueError(f"shard {i}/{k}: need 0 <= i < n")
@@ -103,7 +105,8 @@ def parse_shard(text: str) -> tuple[int, int]:
 
 
 def world_poses(location: Location) -> np.ndarray:
-    """(N, 4, 4) sensor -> world poses in global order; ValueError naming the folder when they are unusable."""
+    """(N, 4, 4) sensor -> world poses in global order; ValueError naming the folder when they are
+    unusable."""
     blocks = []
     for seq in location.sequences:
         where = seq.root if seq.root is not None else seq.name
@@ -124,7 +127,8 @@ def world_poses(location: Location) -> np.ndarray:
 
 
 def candidate_pairs(positions_xy: np.ndarray, gate_m: float) -> np.ndarray:
-    """(P, 2) int64 pairs i < j whose 2-D distance is <= ``gate_m`` (sorted), from a KD-tree over positions."""
+    """(P, 2) int64 pairs i < j whose 2-D distance is <= ``gate_m`` (sorted), from a KD-tree over
+    positions."""
     if len(positions_xy) < 2:
         return np.zeros((0, 2), dtype=np.int64)
     pairs = cKDTree(positions_xy).query_pairs(gate_m * (1 + 1e-9) + 1e-9, output_type="ndarray")
@@ -150,7 +154,8 @@ def default_loader(path: Path) -> np.ndarray:
 
 @dataclass
 class _Clouds:
-    """Voxelised world-frame clouds of the scans in use, concatenated: scan s = points[start[s]:start[s+1]]."""
+    """Voxelised world-frame clouds of the scans in use, concatenated: scan s =
+    points[start[s]:start[s+1]]."""
 
     points: np.ndarray  # (P, 3) float64 centroids
     cells: np.ndarray  # (P, 3) int32 cell of each centroid on the tau grid (for the pre-filter)
@@ -169,11 +174,12 @@ def overlap_matrix(
     chunk_rows: int = 64,
     scan_loader: ScanLoader | None = None,
 ) -> OverlapMatrix:
-    """Eq. 3 for every pair of scans of ``location`` closer than ``gate_m`` (2-D pose distance), else 0.
+    """Eq. 3 for every pair of scans of ``location`` within ``gate_m`` (2-D pose distance), else 0.
 
-    Scans are read with ``scan_loader`` (default ``helios_lpr.io.load_scan(path, "benchmark")``, metres in
-    the sensor frame) and moved to the world frame with ``Sequence.poses``. ``workers`` threads (0 = all
-    cores); ``shard=(i, n)`` fills only the rows of shard i. Entries equal ``float32(overlap(a, b))``.
+    Scans are read with ``scan_loader`` (default ``helios_lpr.io.load_scan(path, "benchmark")``,
+    metres in the sensor frame) and moved to the world frame with ``Sequence.poses``. ``workers``
+    threads (0 = all cores); ``shard=(i, n)`` fills only the rows of shard i. Entries equal
+    ``float32(overlap(a, b))``.
     """
     tau = resolve_tau(voxel_m, tau_m)
     if not gate_m > 0:
@@ -225,7 +231,8 @@ def _voxelise_all(
     workers: int,
     progress: bool,
 ) -> _Clouds:
-    """Read, transform and voxelise each needed scan once (threads: file reads and sorts release the GIL)."""
+    """Read, transform and voxelise each needed scan once (threads: file reads and sorts release the
+    GIL)."""
     from tqdm import tqdm
 
     def one(i: int) -> np.ndarray:
@@ -239,7 +246,7 @@ def _voxelise_all(
     clouds: list[np.ndarray] = [np.zeros((0, 3))] * len(paths)
     with ThreadPoolExecutor(max_workers=workers) as pool:
         bar = tqdm(total=len(todo), desc="voxelise", unit="scan", disable=not progress)
-        for i, cloud in zip(todo, pool.map(one, todo)):
+        for i, cloud in zip(todo, pool.map(one, todo), strict=False):
             clouds[i] = cloud
             bar.update(1)
         bar.close()
@@ -285,7 +292,7 @@ def _count_all(
 
 
 def _count_into(clouds: _Clouds, t: int, sources: np.ndarray, tau_m: float) -> np.ndarray:
-    """(S,) matches of each source scan's centroids in destination t (NN strictly closer than tau)."""
+    """(S,) matches of each source scan's centroids in destination t (NN closer than tau)."""
     t_pts = clouds.points[clouds.start[t] : clouds.start[t + 1]]
     if len(t_pts) == 0:
         return np.zeros(len(sources), dtype=np.int64)
@@ -310,7 +317,8 @@ def _count_into(clouds: _Clouds, t: int, sources: np.ndarray, tau_m: float) -> n
 def _near_cells(t_cells: np.ndarray, q_cells: np.ndarray) -> np.ndarray:
     """(Q,) bool: query cell within one cell (3x3x3 block) of a cell holding a destination centroid.
 
-    Cells are tau wide, so a point closer than tau to a centroid lies in such a block: the filter is exact.
+    Cells are tau wide, so a point closer than tau to a centroid lies in such a block: the filter is
+    exact.
     """
     lo = t_cells.min(axis=0) - 1
     shape = t_cells.max(axis=0) + 2 - lo  # dilated box of the destination, in cells
@@ -349,7 +357,8 @@ def _pair_values(
 def _assemble(
     n: int, pairs: np.ndarray, values: np.ndarray, row_lo: int, row_hi: int
 ) -> sp.csr_matrix:
-    """Symmetric CSR of the non-zero pair values plus the unit diagonal, restricted to rows [row_lo, row_hi)."""
+    """Symmetric CSR of the non-zero pair values plus the unit diagonal, restricted to rows [row_lo,
+    row_hi)."""
     nz = values > 0
     i, j, v = pairs[nz, 0], pairs[nz, 1], values[nz]
     diag = np.arange(row_lo, row_hi)

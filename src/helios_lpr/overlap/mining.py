@@ -1,18 +1,20 @@
-"""Training tuples: who is a positive, semi-positive or negative of whom (paper III-C, NETWORK.md 6).
+"""Training tuples: who is a positive, semi-positive or negative of whom (paper III-C, NETWORK 6).
 
 Overlap-based (``mine_overlap``), from each place's overlap matrix, row i = query i, self excluded:
     positive       ov > 0.5
     semi-positive  0 < ov <= 0.5
     negative       ov = 0 (implicit: not stored; includes every pair beyond the 200 m gate)
-Distance-based (``mine_distance``, the paper's comparison), 2-D distance d between trajectory positions:
+Distance-based (``mine_distance``, the paper's comparison), 2-D distance d between trajectory
+positions:
     positive       d <= d_pos           stored with overlap 1.0
-    semi/ignored   d_pos < d <= d_neg   stored with overlap ``band_overlap`` (default 0.25, in (0, 0.5])
+    semi/ignored   d_pos < d <= d_neg   stored with ``band_overlap`` (default 0.25, in (0, 0.5])
     negative       d > d_neg            implicit 0
-so that ``overlap_block`` maps both kinds onto the same classes (> 0.5 positive, (0, 0.5] semi, 0 negative);
-a trainer that wants the classic "ignore the band" rule drops the semi class when ``kind == "distance"``.
+so that ``overlap_block`` maps both kinds onto the same classes (> 0.5 positive, (0, 0.5] semi, 0
+negative); a trainer that wants the classic "ignore the band" rule drops the semi class when ``kind
+== "distance"``.
 
-A split's places are concatenated (places sorted, each in its global order: sorted folders, then rows);
-pairs of different places are negatives (their coordinates are unrelated).
+A split's places are concatenated (places sorted, each in its global order: sorted folders, then
+rows); pairs of different places are negatives (their coordinates are unrelated).
 
 File format (``PairIndex.save``; ``np.load(allow_pickle=False)``), ``helios-pairs-v1``:
     format        0-d str   "helios-pairs-v1"
@@ -45,7 +47,8 @@ NAN = float("nan")
 
 @dataclass
 class PairIndex:
-    """Rows = scans of a split; ``pairs`` holds the non-negative partners of each query with their overlap."""
+    """Rows = scans of a split; ``pairs`` holds the non-negative partners of each query with their
+    overlap."""
 
     scan_paths: list[str]
     timestamps_ns: np.ndarray  # (N,) int64
@@ -76,8 +79,9 @@ class PairIndex:
             or self.offsets[-1] != n
         ):
             raise ValueError(
-                f"PairIndex: inconsistent sizes (scans {n}, timestamps {self.timestamps_ns.shape}, positions "
-                f"{self.positions_m.shape}, pairs {self.pairs.shape}, {len(self.names)} names, offsets end "
+                f"PairIndex: inconsistent sizes (scans {n}, timestamps "
+                f"{self.timestamps_ns.shape}, positions {self.positions_m.shape}, pairs "
+                f"{self.pairs.shape}, {len(self.names)} names, offsets end "
                 f"{self.offsets[-1] if len(self.offsets) else None})"
             )
         if self.kind not in ("overlap", "distance"):
@@ -97,7 +101,8 @@ class PairIndex:
         return idx[keep], ov[keep]
 
     def semi_positives(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Sorted indices j != i with negative_overlap < ov(i, j) <= positive_overlap, and the overlaps."""
+        """Sorted indices j != i with negative_overlap < ov(i, j) <= positive_overlap, and the
+        overlaps."""
         idx, ov = self._row(i)
         keep = (ov > self.negative_overlap) & (ov <= self.positive_overlap)
         return idx[keep], ov[keep]
@@ -112,7 +117,7 @@ class PairIndex:
         return self._has_positive
 
     def overlap_block(self, indices: np.ndarray | list[int]) -> np.ndarray:
-        """(B, B) float32 ov(indices[a], indices[b]) (row = query); 1 where both are the same scan."""
+        """(B, B) float32 ov(indices[a], indices[b]) (row = query); 1 where both are one scan."""
         idx = np.asarray(indices, dtype=np.int64)
         if idx.ndim != 1 or (len(idx) and (idx.min() < 0 or idx.max() >= len(self))):
             raise ValueError(
@@ -176,8 +181,9 @@ def mine_overlap(
 ) -> PairIndex:
     """Overlap-based tuples of every place under ``split_root``.
 
-    ``overlaps``: one matrix per place (paths to ``.npz`` / benchmark ``.txt`` files, or OverlapMatrix
-    objects); default ``<split_root>/overlap_<Place>.npz``. Each must cover exactly that place's folders.
+    ``overlaps``: one matrix per place (paths to ``.npz`` / benchmark ``.txt`` files, or
+    OverlapMatrix objects); default ``<split_root>/overlap_<Place>.npz``. Each must cover exactly
+    that place's folders.
     """
     from helios_lpr.io import list_places, load_location
     from helios_lpr.overlap.storage import check_covers, load_overlap
@@ -214,7 +220,8 @@ def mine_distance(
     positive_overlap: float = 0.5,
     negative_overlap: float = 0.0,
 ) -> PairIndex:
-    """Distance-based tuples (2-D trajectory distance within each place), encoded as overlaps (module doc)."""
+    """Distance-based tuples (2-D trajectory distance within each place), encoded as overlaps
+    (module doc)."""
     from helios_lpr.io import list_places, load_location
 
     _check_thresholds(positive_overlap, negative_overlap)
@@ -285,7 +292,8 @@ def _assign_overlaps(split_root, places, locations, overlaps, load_overlap, prog
 
 
 def _place_of_text(path: Path, places: list[str]) -> str:
-    """A text matrix names its place in the file name: ``overlap_<Place>.txt`` / ``overlap_matrix_<Place>.txt``."""
+    """A text matrix names its place in the file name: ``overlap_<Place>.txt`` /
+    ``overlap_matrix_<Place>.txt``."""
     tail = path.stem.rsplit("_", 1)[-1]
     if tail not in places:
         raise ValueError(

@@ -3,12 +3,13 @@
     O^(P1, P2) = 2 * #{p in P1 : NN(p, P2) < tau} / (N1 + N2)
     O(P1, P2)  = min(1, max(O^(P1, P2), O^(P2, P1)))
 
-as the authors' tool computes it (NETWORK.md 5): both clouds are voxelised first (one centroid per occupied
-``voxel_m`` cell, PCL VoxelGrid semantics: cells ``floor(p / voxel_m)`` of the world frame), N1 and N2 are the
-voxelised counts, a match is a nearest neighbour strictly closer than ``tau`` (default 1.5 x voxel).
+as the authors' tool computes it (NETWORK.md 5): both clouds are voxelised first (one centroid per
+occupied ``voxel_m`` cell, PCL VoxelGrid semantics: cells ``floor(p / voxel_m)`` of the world
+frame), N1 and N2 are the voxelised counts, a match is a nearest neighbour strictly closer than
+``tau`` (default 1.5 x voxel).
 
-The matrix code (`matrix.py`) uses the same three steps (`voxelise`, `count_matches`, `overlap_from_counts`),
-so a matrix entry equals ``float32(overlap(a, b))`` bit for bit.
+The matrix code (`matrix.py`) uses the same steps (`voxelise`, a KD-tree query,
+`overlap_from_counts`), so a matrix entry equals ``float32(overlap(a, b))`` bit for bit.
 """
 
 from __future__ import annotations
@@ -48,12 +49,14 @@ def voxelise(points_m: np.ndarray, voxel_m: float = 4.0) -> np.ndarray:
 
 
 def match_radius(tau_m: float) -> float:
-    """Search bound for ``cKDTree.query``: a hair above tau; the strict ``d < tau`` test comes after."""
+    """Search bound for ``cKDTree.query``: a hair above tau; the strict ``d < tau`` test comes
+    after."""
     return float(np.nextafter(tau_m, np.inf)) * (1.0 + 1e-9)
 
 
 def count_matches(tree: cKDTree, points: np.ndarray, tau_m: float) -> np.ndarray:
-    """(M,) bool: whether the nearest neighbour of each point in ``tree`` is strictly closer than tau."""
+    """(M,) bool: whether the nearest neighbour of each point in ``tree`` is strictly closer than
+    tau."""
     if len(points) == 0 or tree.n == 0:
         return np.zeros(len(points), dtype=bool)
     dist, _ = tree.query(points, k=1, distance_upper_bound=match_radius(tau_m))
@@ -66,7 +69,8 @@ def overlap_from_counts(
     n_a: np.ndarray | int,
     n_b: np.ndarray | int,
 ) -> np.ndarray:
-    """Eq. 3 from the match counts and voxelised sizes (arrays broadcast); 0 where both clouds are empty."""
+    """Eq. 3 from the match counts and voxelised sizes (arrays broadcast); 0 where both clouds are
+    empty."""
     m_ab = np.asarray(matches_ab, dtype=np.float64)
     m_ba = np.asarray(matches_ba, dtype=np.float64)
     total = np.asarray(n_a, dtype=np.float64) + np.asarray(n_b, dtype=np.float64)
@@ -80,7 +84,8 @@ def overlap(
 ) -> float:
     """Eq. 3 for two (N, 3+) clouds in metres, both already in the same (world) frame.
 
-    Symmetric by construction (the max of both directions); a cloud with itself gives 1, disjoint clouds 0.
+    Symmetric by construction (the max of both directions); a cloud with itself gives 1, disjoint
+    clouds 0.
     """
     tau = resolve_tau(voxel_m, tau_m)
     va, vb = voxelise(a, voxel_m), voxelise(b, voxel_m)

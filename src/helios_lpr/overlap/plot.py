@@ -1,4 +1,4 @@
-"""One row of an overlap matrix on the trajectory map: how people check overlap ground truth by eye."""
+"""One row of an overlap matrix on the trajectory map: how people check ground truth by eye."""
 
 from __future__ import annotations
 
@@ -17,10 +17,11 @@ def plot_row(
     positive_overlap: float = 0.5,
     title: str | None = None,
 ) -> Path:
-    """Write a PNG: every scan at its (x, y) in grey, scans overlapping query ``row`` coloured by overlap.
+    """Write a PNG: every scan at its (x, y) in grey, the scans overlapping query ``row`` coloured.
 
-    positions_xy: (N, 2) metres in global order (trajectory or pose translations). The query is a red star;
-    positives (ov > positive_overlap) are drawn with a black edge. Uses matplotlib's Agg canvas only.
+    positions_xy: (N, 2) metres in global order (trajectory or pose translations). The query is a
+    red star; positives (ov > positive_overlap) are drawn with a black edge. Uses matplotlib's Agg
+    canvas only.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure

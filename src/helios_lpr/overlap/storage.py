@@ -11,9 +11,10 @@
     voxel_m, tau_m, gate_m  0-d float64 (NaN when unknown)
     shard       (2,) int64       (i, n): rows of shard i of n are filled; (0, 1) = complete
 
-Text (``.txt``): N lines of N whitespace-separated floats, row = query, column = database (PROTOCOL.md 1.4);
-written with 5 significant digits like the authors' tool. Both directions stream one row at a time: the
-3-9 GB text of a real location is never held in memory, only its non-zero entries as float32.
+Text (``.txt``): N lines of N whitespace-separated floats, row = query, column = database
+(PROTOCOL.md 1.4); written with 5 significant digits like the authors' tool. Both directions stream
+one row at a time: the 3-9 GB text of a real location is never held in memory, only its non-zero
+entries as float32.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ FORMAT = "helios-overlap-v1"
 
 
 def save_overlap(path: str | Path, om: OverlapMatrix) -> Path:
-    """Write ``om`` to ``path``: ``.npz`` (compact, compressed) or ``.txt`` (benchmark text, see export_text)."""
+    """Write ``om`` to ``path``: ``.npz`` (compact, compressed) or ``.txt`` (benchmark text, see
+    export_text)."""
     path = Path(path)
     if path.suffix == ".txt":
         return export_text(om, path)
@@ -61,8 +63,9 @@ def load_overlap(
 ) -> OverlapMatrix:
     """Read an overlap file chosen by suffix: our ``.npz`` or the benchmark's ``.txt``.
 
-    ``location`` (required for ``.txt``, which carries no folder names; optional for ``.npz``) gives the
-    folders the matrix must cover; a matrix of another size raises ValueError naming the file and folders.
+    ``location`` (required for ``.txt``, which carries no folder names; optional for ``.npz``) gives
+    the folders the matrix must cover; a matrix of another size raises ValueError naming the file
+    and folders.
     """
     path = Path(path)
     if not path.is_file():
@@ -106,17 +109,19 @@ def _load_npz(path: Path) -> OverlapMatrix:
 def check_covers(
     om: OverlapMatrix, location: Location, path: str | Path = "overlap matrix"
 ) -> None:
-    """Raise unless ``om`` has exactly the folders and scan counts of ``location`` (NETWORK.md bug 10)."""
+    """Raise unless ``om`` has exactly the folders and scan counts of ``location`` (NETWORK.md bug
+    10)."""
     counts = [len(s) for s in location.sequences]
     if om.names != location.names or om.counts != counts:
         diff = [
             f"{a}:{b} vs {c}:{d}"
-            for a, b, c, d in zip(om.names, om.counts, location.names, counts)
+            for a, b, c, d in zip(om.names, om.counts, location.names, counts, strict=False)
             if (a, b) != (c, d)
         ]
         roots = sorted({str(s.root.parent) for s in location.sequences if s.root is not None})
         raise ValueError(
-            f"{path}: covers {len(om.names)} folders / {len(om)} scans, but {', '.join(roots) or 'the data'} "
+            f"{path}: covers {len(om.names)} folders / {len(om)} scans, but "
+            f"{', '.join(roots) or 'the data'} "
             f"has {len(location.names)} folders / {len(location)} scans for {location.place}"
             + (
                 f" (first differences: {diff[:3]})"
@@ -142,7 +147,7 @@ def export_text(om: OverlapMatrix, path: str | Path, progress: bool = False) -> 
         for i in tqdm(range(n), desc="export", unit="row", disable=not progress):
             cells = ["0"] * n
             lo, hi = m.indptr[i], m.indptr[i + 1]
-            for j, v in zip(m.indices[lo:hi].tolist(), m.data[lo:hi].tolist()):
+            for j, v in zip(m.indices[lo:hi].tolist(), m.data[lo:hi].tolist(), strict=False):
                 cells[j] = f"{v:.5g}"
             f.write(" ".join(cells))
             f.write("\n")
@@ -150,7 +155,8 @@ def export_text(om: OverlapMatrix, path: str | Path, progress: bool = False) -> 
 
 
 def import_text(path: str | Path, location: Location, progress: bool = False) -> OverlapMatrix:
-    """Stream a benchmark text matrix into sparse float32; every row must have N = len(location) values."""
+    """Stream a benchmark text matrix into sparse float32; every row must have N = len(location)
+    values."""
     from tqdm import tqdm
 
     path = Path(path)

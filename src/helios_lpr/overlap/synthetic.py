@@ -1,8 +1,9 @@
 """A small procedural street grid and posed scans on it, for the overlap tests and benchmarks.
 
-Not the project's simulator (``helios_lpr.simulation``): a ground plane and box buildings on a Manhattan grid,
-ray-cast analytically, so the overlap code can be checked and timed on many posed scans without meshes. A scan
-is 8192 points in the sensor frame (metres) from rays drawn uniformly inside the sensor's field of view.
+Not the project's simulator (``helios_lpr.simulation``): a ground plane and box buildings on a
+Manhattan grid, ray-cast analytically, so the overlap code can be checked and timed on many posed
+scans without meshes. A scan is 8192 points in the sensor frame (metres) from rays drawn uniformly
+inside the sensor's field of view.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ FOVS: dict[str, FieldOfView] = {
 
 @dataclass(frozen=True)
 class City:
-    """Box buildings ``lo``/``hi`` (M, 3) metres on the ground plane z = 0; streets every ``pitch_m``."""
+    """Box buildings ``lo``/``hi`` (M, 3) metres on the ground plane z = 0; streets every
+    ``pitch_m``."""
 
     lo: np.ndarray
     hi: np.ndarray
@@ -45,7 +47,8 @@ class City:
 def make_city(
     rng: np.random.Generator, extent_m: float, pitch_m: float = 100.0, street_m: float = 20.0
 ) -> City:
-    """Blocks of ``pitch_m`` with streets of ``street_m`` along x = k pitch and y = k pitch, 2x2 buildings a block."""
+    """Blocks of ``pitch_m`` with streets of ``street_m`` along x = k pitch and y = k pitch, 2x2
+    buildings a block."""
     n = int(np.ceil(extent_m / pitch_m)) + 2
     lo, hi = [], []
     half = (pitch_m - street_m) / 2.0
@@ -69,7 +72,8 @@ def make_city(
 def serpentine(
     n: int, spacing_m: float = 5.0, leg_m: float = 1000.0, pitch_m: float = 100.0
 ) -> np.ndarray:
-    """(n, 3) x, y, heading_rad: a path along the streets, ``leg_m`` east, one block north, back west, ..."""
+    """(n, 3) x, y, heading_rad: a path along the streets, ``leg_m`` east, one block north, back
+    west, ..."""
     s = np.arange(n) * spacing_m
     period = 2 * (leg_m + pitch_m)
     u = np.mod(s, period)
@@ -104,7 +108,8 @@ def sensor_pose(x_m: float, y_m: float, yaw_rad: float, height_m: float = 1.8) -
 def cast_scan(
     city: City, pose: np.ndarray, fov: FieldOfView, rng: np.random.Generator, n_points: int = 8192
 ) -> np.ndarray:
-    """(n_points, 4) float32 sensor-frame points (metres) and intensity: ray hits on ground and buildings."""
+    """(n_points, 4) float32 sensor-frame points (metres) and intensity: ray hits on ground and
+    buildings."""
     origin = pose[:3, 3]
     near = _boxes_near(city, origin)
     hits: list[np.ndarray] = []
@@ -161,10 +166,11 @@ def write_synthetic_place(
     pitch_m: float = 300.0,
     city: City | None = None,
 ) -> list[Path]:
-    """Benchmark folders ``<place><NN>-<sensor>`` under ``root`` with scans cast along a serpentine path.
+    """Benchmark folders ``<place><NN>-<sensor>`` under ``root``: scans cast along a serpentine.
 
-    Every session drives the same path (sensors 0.5 m apart along it, small lateral jitter per session);
-    ``pitch_m`` is the distance between the parallel legs of the path. Returns the folders written.
+    Every session drives the same path (sensors 0.5 m apart along it, small lateral jitter per
+    session); ``pitch_m`` is the distance between the parallel legs of the path. Returns the folders
+    written.
     """
     from helios_lpr.io.benchmark import write_sequence
 

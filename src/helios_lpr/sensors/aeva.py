@@ -16,7 +16,7 @@ AEVA_LINE_ELEVATIONS_DEG = np.array([
 ])
 # fmt: on
 AEVA_FIRST_SWEEP_S = 7.3e-3  # first sweep starts 7.3 ms after the frame stamp
-AEVA_SWEEP_PERIOD_S = 5.9e-3  # about 170 Hz polygon
+AEVA_SWEEP_PERIOD_S = 5.867e-3  # "about 5.9 ms" (170 Hz polygon); puts the last sample at 99.4 ms
 AEVA_SAMPLE_S = 2.048e-6
 AEVA_AZIMUTH_RATE_DEG_S = -24.25e3  # left (+) to right (-) of the car
 AEVA_SAMPLES_PER_LINE = 2000  # "up to about 2,000 samples per line": 4.1 ms, 99.3 deg
@@ -63,7 +63,7 @@ AEVA = SensorSpec(
     max_range_m=300.0,
     ref_range_m=200.0,  # real frames reach 195 m; the nominal 500 m is not seen in HeLiPR
     range_noise_m=0.02,
-    dropout=0.0,
+    dropout=0.44,  # calibrated: ~116k simulated returns in demo towns -> ~65k as in HeLiPR
     channels=64,
     fov_azimuth_deg=(-55.0, 55.0),
     fov_elevation_deg=(-11.23, 7.35),

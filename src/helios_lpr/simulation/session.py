@@ -116,7 +116,7 @@ def session_path(roads: RoadNetwork, index: int, length_m: float, rng: np.random
         return random_walk(roads, int(rng.integers(len(roads.nodes_m))), length_m, rng)
     n = len(first)
     k0 = int(rng.integers(0, max(1, n // 3)))
-    chunk = first[k0 : k0 + max(2, n // 2)]
+    chunk = first[k0 : k0 + max(3, int(0.6 * n) + 1)]  # re-drive ~60 % of the first route
     if index % 2 == 1:
         chunk = chunk[::-1]
     return random_walk(roads, chunk[0], length_m, rng, prefix=chunk)

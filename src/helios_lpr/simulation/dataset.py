@@ -1,0 +1,167 @@
+"""`simulate()`: write a whole simulated dataset root in the benchmark layout (DEVELOPING.md).
+
+Per place: build the world, plan every session's route, then for each session build its scene and, at
+each 5 m keyframe, place the moving objects and scan with every sensor (all sensors share the frame stamp).
+Scans go through `io.preprocess.to_benchmark` and `io.benchmark.write_sequence`. Every random stream is
+derived from (seed, place, session, purpose[, keyframe, sensor]), so the output does not depend on the
+number of workers or on the order of the work: the same seed gives byte-identical files.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from helios_lpr.sensors import get_sensor, mounting_pose
+from helios_lpr.simulation.presets import DatasetSpec, PlaceSpec, get_preset
+from helios_lpr.simulation.raycast import scan_full
+from helios_lpr.simulation.session import Route, dynamic_scene, make_route, make_session, session_path
+from helios_lpr.simulation.world import World, build_world
+
+BASE_STAMP_NS = 1_690_000_000_000_000_000  # 2023-07-22, the HeLiPR era
+DAY_NS = 86_400 * 10**9
+FRAME_NS = 100_000_000
+_PURPOSE = {"world": 0, "route": 1, "session": 2, "dynamic": 3, "sensor": 4}
+_SENSOR_CODE = {"Aeva": 0, "Avia": 1, "Ouster": 2, "Velodyne": 3, "OS1": 4, "HDL64": 5}
+
+
+def stream(seed: int, place: int, *keys: int | str) -> np.random.Generator:
+    """An independent generator for one purpose of one place (strings map to fixed codes)."""
+    codes = [_PURPOSE.get(k, _SENSOR_CODE.get(k)) if isinstance(k, str) else int(k) for k in keys]
+    if any(c is None for c in codes):
+        raise ValueError(f"unknown random stream keys {keys}")
+    return np.random.default_rng([int(seed), int(place), *codes])
+
+
+@dataclass
+class PlacePlan:
+    """A place's world and the routes and keyframes of its sessions."""
+
+    spec: PlaceSpec
+    world: World
+    routes: list[Route]
+    keyframes: list[np.ndarray]  # per session, indices into the route's 10 Hz frames
+
+
+def plan_place(spec: PlaceSpec, place_index: int, seed: int, keyframe_m: float = 5.0) -> PlacePlan:
+    """World + session routes (later sessions re-drive part of the first, some in reverse)."""
+    from helios_lpr.io.benchmark import select_keyframes
+
+    world = build_world(spec.kind, stream(seed, place_index, "world"), size_m=spec.size_m)
+    routes, keyframes, first = [], [], None
+    for s in range(spec.sessions):
+        rng = stream(seed, place_index, "route", s)
+        path = session_path(world.roads, s, spec.route_m, rng, first)
+        first = path if first is None else first
+        route = make_route(world, path, rng)
+        routes.append(route)
+        keyframes.append(select_keyframes(route.positions_m[:, :2], keyframe_m))
+    return PlacePlan(spec, world, routes, keyframes)
+
+
+def write_place(
+    plan: PlacePlan, place_index: int, seed: int, root: Path, sensors: tuple[str, ...],
+    tick: Callable[[int], None] | None = None,
+) -> dict:
+    """Scan and write every session x sensor folder of a place; returns its manifest entry."""
+    from helios_lpr.io.benchmark import write_sequence
+    from helios_lpr.io.preprocess import crop_livox_fov, to_benchmark
+
+    spec = plan.spec
+    folders: dict[str, int] = {}
+    for s, (route, keys) in enumerate(zip(plan.routes, plan.keyframes)):
+        session = make_session(plan.world, s, stream(seed, place_index, "session", s))
+        stamps = BASE_STAMP_NS + (place_index * 40 + s) * DAY_NS + keys.astype(np.int64) * FRAME_NS
+        scans: dict[str, list[np.ndarray]] = {name: [] for name in sensors}
+        poses: dict[str, list[np.ndarray]] = {name: [] for name in sensors}
+        for k, frame in enumerate(keys):
+            dyn = dynamic_scene(plan.world, route, int(frame), stream(seed, place_index, "dynamic", s, k))
+            scenes = [session.scene] + ([dyn] if dyn is not None else [])
+            for name in sensors:
+                rng = stream(seed, place_index, "sensor", s, k, name)
+                pose = route.poses[frame] @ mounting_pose(name)
+                result = scan_full(scenes, get_sensor(name), pose, rng)
+                where = f"{spec.name}{s + 1:02d}-{name} frame {int(frame)}"
+                points = crop_livox_fov(result.points) if name == "Avia" else result.points  # toolbox step 2
+                scans[name].append(to_benchmark(points, rng, intensity_full_scale=1.0, source=where))
+                poses[name].append(pose)
+            if tick is not None:
+                tick(len(sensors))
+        for name in sensors:
+            folder = root / spec.split / f"{spec.name}{s + 1:02d}-{name}"
+            pose_arr = np.stack(poses[name])  # (K, 4, 4)
+            write_sequence(folder, stamps, scans[name], pose_arr[:, :2, 3], pose_arr)
+            folders[folder.name] = len(keys)
+    return {"kind": spec.kind, "split": spec.split, "sessions": spec.sessions, "folders": folders}
+
+
+def _place_job(args: tuple) -> tuple[str, dict]:
+    spec, place_index, seed, root, sensors, keyframe_m = args
+    plan = plan_place(spec, place_index, seed, keyframe_m)
+    return spec.name, write_place(plan, place_index, seed, Path(root), sensors)
+
+
+def simulate(
+    preset_or_spec: str | DatasetSpec,
+    out_dir: str | Path,
+    seed: int = 0,
+    progress: bool = True,
+    workers: int = 1,
+) -> Path:
+    """Write a simulated dataset root (`dataset.json` + `<split>/<Place><NN>-<Sensor>/`); returns it.
+
+    workers > 1 simulates places in parallel processes (same files as workers = 1).
+    """
+    from tqdm import tqdm
+
+    spec = get_preset(preset_or_spec) if isinstance(preset_or_spec, str) else preset_or_spec
+    for name in spec.sensors:
+        get_sensor(name)  # fail before any work on an unknown sensor
+    root = Path(out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    entries: dict[str, dict] = {}
+    if workers <= 1:
+        plans = [plan_place(p, i, seed, spec.keyframe_m) for i, p in enumerate(spec.places)]
+        total = sum(len(k) for plan in plans for k in plan.keyframes) * len(spec.sensors)
+        with tqdm(total=total, desc=f"simulate {spec.name}", unit="scan", disable=not progress) as bar:
+            for i, plan in enumerate(plans):
+                entries[plan.spec.name] = write_place(plan, i, seed, root, spec.sensors, tick=bar.update)
+    else:
+        jobs = [(p, i, seed, str(root), spec.sensors, spec.keyframe_m) for i, p in enumerate(spec.places)]
+        with ProcessPoolExecutor(max_workers=workers) as pool, tqdm(
+            total=len(jobs), desc=f"simulate {spec.name}", unit="place", disable=not progress
+        ) as bar:
+            for name, entry in pool.map(_place_job, jobs):
+                entries[name] = entry
+                bar.update(1)
+    write_manifest(root, spec, seed, entries)
+    return root
+
+
+def write_manifest(root: Path, spec: DatasetSpec, seed: int, entries: dict[str, dict]) -> Path:
+    """dataset.json: preset, seed, sensors, and per split the places with their folders and scan counts."""
+    splits: dict[str, dict] = {}
+    for place in spec.places:
+        entry = entries[place.name]
+        splits.setdefault(place.split, {})[place.name] = {
+            "kind": entry["kind"],
+            "sessions": entry["sessions"],
+            "folders": entry["folders"],
+        }
+    manifest = {
+        "generator": "helios_lpr.simulation",
+        "preset": spec.name,
+        "seed": int(seed),
+        "sensors": list(spec.sensors),
+        "keyframe_m": spec.keyframe_m,
+        "splits": splits,
+        "spec": spec.to_dict(),
+    }
+    path = root / "dataset.json"
+    path.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    return path

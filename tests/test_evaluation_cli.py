@@ -1,0 +1,138 @@
+"""`helios evaluate` end to end on a small dataset root written in the test."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from typer.testing import CliRunner
+
+from helios_lpr.cli import app
+from helios_lpr.evaluation.pickles import write_benchmark_pickles
+from helios_lpr.io import load_location
+from helios_lpr.io.benchmark import write_sequence
+from helios_lpr.overlap import OverlapMatrix, save_overlap
+
+SENSORS = ("Aeva", "Avia", "Ouster", "Velodyne")
+N_SCANS = 36
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """Town01/02 x 4 sensors, 36 scans 10 s apart on a loop of 12 places (scans: random points)."""
+    rng = np.random.default_rng(0)
+    root = tmp_path_factory.mktemp("town")
+    places = np.arange(N_SCANS) % 12
+    for session in (1, 2):
+        for sensor in SENSORS:
+            stamps = session * 10**13 + np.arange(N_SCANS, dtype=np.int64) * 10**10
+            angle = places * (2 * np.pi / 12)
+            xy = np.stack([100 * np.cos(angle), 100 * np.sin(angle)], axis=1)
+            scans = [
+                np.hstack([rng.uniform(-0.5, 0.5, (8192, 3)), rng.random((8192, 1))]).astype(
+                    np.float32
+                )
+                for _ in range(N_SCANS)
+            ]
+            write_sequence(root / f"Town{session:02d}-{sensor}", stamps, scans, xy)
+    location = load_location(root, "Town")
+    pos = np.concatenate([places for _ in location.sequences])
+    dense = (pos[:, None] == pos[None, :]).astype(np.float32) * 0.9  # same place: overlap 0.9
+    om = OverlapMatrix(sp.csr_matrix(dense), location.names, [N_SCANS] * len(location.names))
+    save_overlap(root / "overlap_Town.npz", om)
+    desc = {
+        s.name: (np.eye(12)[places] * 5 + rng.normal(0, 1.0, (N_SCANS, 12))).astype(np.float32)
+        for s in location.sequences
+    }
+    np.savez(root.parent / "desc.npz", **desc)
+    return root, root.parent / "desc.npz", location, om, desc
+
+
+def _run(*args):
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    return result
+
+
+def test_evaluate_descriptors_writes_the_json_schema_and_report(dataset, tmp_path):
+    root, desc_file, *_ = dataset
+    out = tmp_path / "out.json"
+    result = _run(
+        "evaluate", root, "--place", "Town", "--overlap", root / "overlap_Town.npz",
+        "--descriptors", desc_file, "--json", out, "--report", tmp_path / "report",
+        "--set", "eval.intra_min_database=5",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    data = json.loads(out.read_text())
+    assert set(data) == {"pairs", "table"}
+    assert len(data["pairs"]) == 2 * 8
+    assert all(set(p) == {"database", "query", "recall"} for p in data["pairs"])
+    assert all(len(p["recall"]) == 30 and 0 <= min(p["recall"]) for p in data["pairs"])
+    assert set(data["table"]) == {"Ouster", "Aeva"}
+    assert set(data["table"]["Aeva"]) == {"Narrow", "Wide"}
+    intra = next(p for p in data["pairs"] if p["database"] == p["query"] == "Town01-Ouster")
+    assert intra["recall"] is not None  # 36 scans over 350 s, revisits every 120 s
+    for name in ("metrics.json", "table.md", "recall.png", "pr.png", "report.html"):
+        assert (tmp_path / "report" / name).is_file()
+    html = (tmp_path / "report" / "report.html").read_text()
+    assert "data:image/png;base64," in html and "Town N" in html
+    assert "| Ouster | desc |" in result.output  # the Table I layout printed
+
+
+def test_evaluate_default_overlap_path_and_pairs(dataset, tmp_path):
+    root, desc_file, *_ = dataset
+    out = tmp_path / "pair.json"
+    result = _run("evaluate", root, "--place", "Town", "--descriptors", desc_file, "--json", out,
+                  "--pair", "Town01-Aeva:Town02-Aeva")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    data = json.loads(out.read_text())
+    assert [(p["database"], p["query"]) for p in data["pairs"]] == [("Town01-Aeva", "Town02-Aeva")]
+
+
+def test_evaluate_benchmark_pickles(dataset, tmp_path):
+    root, desc_file, location, om, desc = dataset
+    db, q = write_benchmark_pickles(location, om, ["Town01-Ouster", "Town01-Aeva"],
+                                    ["Town01-Avia", "Town02-Velodyne"], tmp_path)  # fmt: skip
+    out = tmp_path / "pk.json"
+    result = _run("evaluate", tmp_path, "--db-pickle", db, "--query-pickle", q,
+                  "--descriptors", desc_file, "--json", out)  # fmt: skip
+    assert result.exit_code == 0, result.output
+    data = json.loads(out.read_text())
+    assert len(data["pairs"]) == 4
+    # Same numbers as evaluating with the full overlap matrix.
+    from helios_lpr.evaluation import evaluate
+
+    ref = evaluate(desc, om, location, pairs=[(p["database"], p["query"]) for p in data["pairs"]])
+    assert [p.recall for p in ref.pairs] == [p["recall"] for p in data["pairs"]]
+
+
+def test_evaluate_handcrafted_method_on_scans(dataset, tmp_path):
+    root, *_ = dataset
+    out = tmp_path / "sc.json"
+    result = _run("evaluate", root, "--place", "Town", "--method", "solid", "--json", out,
+                  "--pair", "Town01-Ouster:Town02-Velodyne", "--runtime",
+                  "--save-descriptors", tmp_path / "solid.npz")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    data = json.loads(out.read_text())
+    assert len(data["pairs"]) == 1 and len(data["pairs"][0]["recall"]) == 30
+    saved = np.load(tmp_path / "solid.npz")
+    assert saved["Town01-Ouster"].shape[0] == N_SCANS
+    assert "runtime per scan" in result.output
+
+
+def test_evaluate_bad_input_exits_with_a_message(dataset, tmp_path):
+    root, desc_file, location, om, desc = dataset
+    bad = dict(desc)
+    bad["Town02-Avia"] = bad["Town02-Avia"][:-1]
+    np.savez(tmp_path / "bad.npz", **bad)
+    result = _run("evaluate", root, "--place", "Town", "--descriptors", tmp_path / "bad.npz")
+    assert result.exit_code == 2
+    assert "Town02-Avia: 35 rows but the folder has 36 scans" in result.output
+    result = _run("evaluate", root, "--place", "Town")
+    assert result.exit_code == 2 and "exactly one of" in result.output
+    result = _run("evaluate", root, "--place", "Town", "--descriptors", desc_file,
+                  "--overlap", tmp_path / "missing.npz")  # fmt: skip
+    assert result.exit_code == 2 and "not found" in result.output
+    result = _run("evaluate", root, "--place", "Town", "--method", "nope")
+    assert result.exit_code == 2 and "unknown --method" in result.output

@@ -1,0 +1,83 @@
+"""Simulated frames against SENSORS.md: returns per frame, range limits, FOV, intensity, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from helios_lpr.geometry import cartesian_to_spherical
+from helios_lpr.sensors import get_sensor, mounting_pose
+from helios_lpr.simulation import build_world, make_session, scan, scan_full
+from helios_lpr.simulation.session import dynamic_scene, make_route, session_path
+
+
+@pytest.fixture(scope="module")
+def drive():
+    rng = np.random.default_rng(7)
+    world = build_world("town", rng, size_m=200.0)
+    route = make_route(world, session_path(world.roads, 0, 200.0, rng, None), rng)
+    session = make_session(world, 0, rng)
+    frames = np.linspace(10, len(route.poses) - 10, 4).astype(int)
+    return world, route, session, frames
+
+
+def _frames(drive, name: str):
+    world, route, session, frames = drive
+    out = []
+    for k, f in enumerate(frames):
+        dyn = dynamic_scene(world, route, int(f), np.random.default_rng(k))
+        scenes = [session.scene] + ([dyn] if dyn is not None else [])
+        out.append(scan_full(scenes, get_sensor(name), route.poses[f] @ mounting_pose(name), np.random.default_rng(k)))
+    return out
+
+
+@pytest.mark.parametrize("name", ["Ouster", "Velodyne", "Avia", "Aeva"])
+def test_returns_per_frame_are_within_20_percent_of_the_real_sensor(drive, name):
+    sensor = get_sensor(name)
+    counts = [len(r.points) for r in _frames(drive, name)]
+    real = np.mean(sensor.real_returns_per_frame)
+    assert abs(np.mean(counts) / real - 1.0) < 0.2, (counts, real)
+
+
+@pytest.mark.parametrize("name", ["Ouster", "Velodyne", "Avia", "Aeva", "OS1"])
+def test_returns_respect_range_limits_fov_and_channels(drive, name):
+    sensor = get_sensor(name)
+    for result in _frames(drive, name)[:2]:
+        pts = result.points
+        assert pts.dtype == np.float32 and pts.shape[1] == 4 and np.isfinite(pts).all()
+        sph = cartesian_to_spherical(pts[:, :3].astype(np.float64))
+        assert sph[:, 0].min() >= sensor.min_range_m - 0.1 and sph[:, 0].max() <= sensor.max_range_m + 0.1
+        el = np.rad2deg(sph[sph[:, 0] > 5.0, 2])  # near points see the beam-origin offsets
+        assert el.min() >= sensor.fov_elevation_deg[0] - 0.6 and el.max() <= sensor.fov_elevation_deg[1] + 0.6
+        assert 0.0 <= pts[:, 3].min() and pts[:, 3].max() <= 1.0 and pts[:, 3].std() > 0.02
+        assert len(np.unique(result.channel)) > 0.8 * sensor.channels
+        assert len(result.time_offset_s) == len(pts)
+
+
+def test_scan_is_deterministic_given_the_generator(drive):
+    _, route, session, frames = drive
+    pose = route.poses[frames[1]] @ mounting_pose("Avia")
+    a = scan(session, "Avia", pose, np.random.default_rng(3))
+    b = scan(session, "Avia", pose, np.random.default_rng(3))
+    c = scan(session, "Avia", pose, np.random.default_rng(4))
+    np.testing.assert_array_equal(a, b)
+    assert len(a) != len(c) or not np.array_equal(a, c)
+
+
+def test_points_are_in_the_sensor_frame(drive):
+    """Mapping a frame to the world with its pose lands the ground points on the terrain."""
+    world, route, session, frames = drive
+    pose = route.poses[frames[0]] @ mounting_pose("Ouster")
+    result = scan_full([session.scene], get_sensor("Ouster"), pose, np.random.default_rng(0))
+    world_xyz = result.points[:, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    ground = result.material == 0  # asphalt
+    dz = world_xyz[ground, 2] - world.terrain.height(world_xyz[ground, 0], world_xyz[ground, 1])
+    assert np.median(np.abs(dz)) < 0.1
+
+
+def test_narrow_sensors_see_only_ahead_and_wide_ones_all_round(drive):
+    avia = _frames(drive, "Avia")[0].points
+    ouster = _frames(drive, "Ouster")[0].points
+    assert np.all(avia[:, 0] > 0)
+    az = np.rad2deg(np.arctan2(ouster[:, 1], ouster[:, 0]))
+    assert np.histogram(az, bins=36, range=(-180, 180))[0].min() > 0
