@@ -1,11 +1,12 @@
 """Inference time per 8192-point scan of helios-s and helios on CPU threads (or a CUDA GPU).
 
-Measures, in the same run and on the same scans: the default sparse-conv algorithm ("auto": gather-GEMM or
-grouped pairs), each fast algorithm alone, and the naive one-loop-per-kernel-offset reference; prints
-ms per scan (batch 1, median over repeats), the share of time spent in sparse convolutions (kernel maps
-included), attention and aggregation, and the speed-up ratio naive / auto.
+Measures, in the same run and on the same scans: the default sparse-conv algorithm ("auto":
+gather-GEMM or grouped pairs), each fast algorithm alone, and the naive one-loop-per-kernel-offset
+reference. Prints ms per scan (batch 1, median and min over repeats; algorithms interleaved), the
+share of time in sparse convolutions (kernel maps included), attention and aggregation, and the
+ratio naive / auto.
 
-    python benchmarks/inference.py                     # 2 threads, real samples if present, else synthetic
+    python benchmarks/inference.py          # 2 threads, the real samples if present, else synthetic
     python benchmarks/inference.py --threads 1 --repeats 10 --models helios-s
     python benchmarks/inference.py --device cuda       # on a GPU machine
 """
@@ -35,7 +36,8 @@ SAMPLES = [
 
 
 def synthetic_scan(rng: np.random.Generator, n: int = 8192, radius_m: float = 80.0) -> np.ndarray:
-    """(n, 3) metres: ground, two building faces and poles around the sensor (a street-like scene)."""
+    """(n, 3) metres: ground, two building faces and poles around the sensor (a street-like
+    scene)."""
     k = n // 3
     r = radius_m * np.sqrt(rng.uniform(0.005, 1, k))
     a = rng.uniform(-np.pi, np.pi, k)
@@ -50,7 +52,8 @@ def synthetic_scan(rng: np.random.Generator, n: int = 8192, radius_m: float = 80
 
 
 def load_scans(rng: np.random.Generator) -> tuple[list[torch.Tensor], list[str]]:
-    """Benchmark-unit inputs (8192 points each): the real samples if readable, else 3 synthetic scans."""
+    """Benchmark-unit inputs (8192 points each): the real samples if readable, else 3 synthetic
+    scans."""
     scans, names = [], []
     try:
         from helios_lpr.io import load_scan
@@ -105,7 +108,8 @@ class StageTimer:
 def time_algorithms(model, scans, algorithms, repeats: int, sync) -> dict[str, tuple[float, float]]:
     """(median, min) ms per scan for each algorithm, batch 1.
 
-    The algorithms are interleaved scan by scan, so a burst of load from other processes hits all of them
+    The algorithms are interleaved scan by scan, so a burst of load from other processes hits all
+    of them
     alike; one warm-up pass first.
     """
     times: dict[str, list[float]] = {a: [] for a in algorithms}

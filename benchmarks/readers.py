@@ -5,6 +5,10 @@ temporary directory; calls alternate between the reader and the reference so loa
 machine hits both alike. Reported: median seconds per call, points/s, and ratio = load_scan /
 np.fromfile(uint8).
 
+A second table times ``preprocess.to_benchmark`` on the real sample scans (when present) with the
+toolbox's linear voxel-size search against ``search="bisect"`` (ratio = linear / bisect, and whether
+both chose the same voxel size).
+
     python benchmarks/readers.py [--repeats 15]
 """
 
@@ -18,6 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from helios_lpr.io import RECORD_DTYPES, load_scan
+from helios_lpr.io.preprocess import crop_range, to_benchmark, voxel_size_for
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+REAL_SCANS = {
+    "kitti": "kitti/hdl64_000000.bin",
+    "aeva": "helipr_aeva/000000.bin",
+    "avia": "helipr_avia/000000.bin",
+}
 
 # Records per file, as in real frames (SENSORS.md): OS2-128 ~120k, VLP-16 28.8k, Avia ~12.3k, ...
 SIZES = {
@@ -83,6 +95,31 @@ def main() -> None:
                 f"{fmt:10s} {n:8d} {path.stat().st_size / 1e6:6.2f} {reader_s * 1e3:13.3f} "
                 f"{reference_s * 1e3:12.3f} {n / reader_s / 1e6:7.1f} {reader_s / reference_s:6.1f}"
             )
+    preprocess_table()
+
+
+def preprocess_table() -> None:
+    print(
+        f"\n{'to_benchmark':12s} {'points':>8s} {'linear s':>9s} {'bisect s':>9s} "
+        f"{'ratio':>6s} same"
+    )
+    for fmt, relative in REAL_SCANS.items():
+        path = REAL / relative
+        if not path.is_file():
+            print(f"{fmt:12s} (real sample {relative} not found)")
+            continue
+        points = load_scan(path, fmt)
+        t0 = time.perf_counter()
+        to_benchmark(points, np.random.default_rng(0), intensity_full_scale=1.0)
+        t1 = time.perf_counter()
+        to_benchmark(points, np.random.default_rng(0), intensity_full_scale=1.0, search="bisect")
+        t2 = time.perf_counter()
+        xyz = crop_range(points)[:, :3]
+        same = voxel_size_for(xyz, search="linear") == voxel_size_for(xyz, search="bisect")
+        print(
+            f"{fmt:12s} {len(points):8d} {t1 - t0:9.3f} {t2 - t1:9.3f} "
+            f"{(t1 - t0) / (t2 - t1):6.1f} {same}"
+        )
 
 
 if __name__ == "__main__":

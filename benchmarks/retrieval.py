@@ -1,18 +1,18 @@
-"""Retrieval time: faiss vs brute-force numpy against the paper's ~1.6k database, and an approximate
-index vs exact search on a large database (same run, same data; timings are ratios on a noisy box).
+"""Retrieval time: faiss vs brute-force numpy against the paper's ~1.6k database, and an
+approximate index vs exact search on a large database (same run and data; ratios on a noisy box).
 
 Part 1 (Table V's retrieval column): 1.6k x 8448 float32 database (HeLiOS (64, 128, 256)), top-30 by
-L2. Exact faiss (`FaissRetriever`, IndexFlatL2 + the tie-exact re-rank) on a prebuilt index vs numpy
-brute force (precomputed database norms, one matmul, argpartition + sort), both for single queries (the
-online case; the paper reports 19.8 ms) and for a batch of queries (ms per query, amortised). Checks
-that both return the same top-30.
+L2. Exact faiss (`FaissRetriever`: IndexFlatL2 + the re-rank of near ties) on a prebuilt index vs
+numpy brute force (precomputed database norms, one matmul, argpartition + sort), both for single
+queries (the online case; the paper reports 19.8 ms) and for a batch of queries (ms per query,
+amortised). Checks that both return the same top-30.
 
-Part 2: N x 256 database (default 1M), clustered like place descriptors (queries = database rows plus
-noise). Exact faiss flat vs IVF-Flat (and HNSW at a smaller N, its build is the slow part): build time,
-ms per query and recall@1 of the approximate index against the exact top-1.
+Part 2: N x 256 database (default 1M), clustered like place descriptors (queries = database rows
+plus noise). Exact faiss flat vs IVF-Flat (and HNSW at a smaller N: its build is the slow part):
+build time, ms per query and recall@1 of the approximate index against the exact top-1.
 
-    python benchmarks/retrieval.py                        # full run (~2-4 minutes on 2 cores)
-    python benchmarks/retrieval.py --large-n 200000 --hnsw-n 50000   # quicker
+    python benchmarks/retrieval.py                                  # full run, several minutes
+    python benchmarks/retrieval.py --large-n 200000 --hnsw-n 20000  # quicker
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from helios_lpr.evaluation.retrieval import FaissRetriever, approximate_recall
 
 
 def numpy_topk(db: np.ndarray, db_sq: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
-    """Brute-force squared-L2 top-k: |d|^2 - 2 q.d (|q|^2 is constant per row), then partial sort."""
+    """Brute-force squared-L2 top-k: |d|^2 - 2 q.d (|q|^2 is constant per row), partial sort."""
     dist = db_sq[None, :] - 2.0 * (queries @ db.T)  # (Q, M)
     part = np.argpartition(dist, k - 1, axis=1)[:, :k]  # (Q, k) unordered
     order = np.argsort(np.take_along_axis(dist, part, axis=1), axis=1, kind="stable")
@@ -37,7 +37,7 @@ def per_query_ms(fn, queries: np.ndarray, single: int) -> tuple[float, float]:
     """(median ms of single-query calls, ms per query of one batched call)."""
     fn(queries[:1])  # warm-up
     times = []
-    for i in range(single):
+    for i in range(min(single, len(queries))):
         start = time.perf_counter()
         fn(queries[i : i + 1])
         times.append(time.perf_counter() - start)
@@ -65,10 +65,12 @@ def part_paper_database(rng: np.random.Generator, m: int, dim: int, n_queries: i
         lambda q: retriever.search_index(index, q, k, db=db), queries, 100
     )
     n_single, n_batch = per_query_ms(lambda q: numpy_topk(db, db_sq, q, k), queries, 100)
+    r_single, r_batch = per_query_ms(lambda q: index.search(q, k), queries, 100)
     print(f"faiss index build: {build_ms:.1f} ms; identical top-{k} lists: {agree * 100:.1f} %")
     print(f"{'':24s}{'single query':>14s}{'batched':>12s}   (ms per query)")
     print(f"{'faiss flat (exact)':24s}{f_single:14.3f}{f_batch:12.3f}")
     print(f"{'numpy brute force':24s}{n_single:14.3f}{n_batch:12.3f}")
+    print(f"{'faiss raw (no re-rank)':24s}{r_single:14.3f}{r_batch:12.3f}")
     print(
         f"ratio numpy / faiss: single {n_single / f_single:.2f}x, batched {n_batch / f_batch:.2f}x"
     )
@@ -91,31 +93,42 @@ def clustered(rng: np.random.Generator, n: int, dim: int, centres: int) -> np.nd
 def part_large(rng: np.random.Generator, n: int, hnsw_n: int, dim: int, n_queries: int) -> None:
     print(f"\n== approximate vs exact, {n} x {dim} clustered database, {n_queries} queries ==")
     db = clustered(rng, n, dim, centres=max(16, n // 100))
-    pick = rng.integers(0, n, n_queries)
-    queries = db[pick] + 0.3 * rng.standard_normal((n_queries, dim), dtype=np.float32)
+    queries = db[rng.integers(0, n, n_queries)]
+    queries = queries + 0.3 * rng.standard_normal((n_queries, dim), dtype=np.float32)
     rows = []
 
-    def run(name: str, retriever: FaissRetriever, data: np.ndarray, q: np.ndarray, exact):
-        start = time.perf_counter()
-        index = retriever.build(data)
-        build_s = time.perf_counter() - start
-        single, batched = per_query_ms(lambda x: retriever.search_index(index, x, 10), q, 50)
+    def timed(name, retriever, index, q, exact, build_s, size):
+        single, batched = per_query_ms(lambda x: retriever.search_index(index, x, 10), q, 10)
         found = retriever.search_index(index, q, 10)
         recall = 1.0 if exact is None else approximate_recall(exact, found, n=1)
-        rows.append((name, len(data), build_s, single, batched, recall))
-        del index
+        rows.append((name, size, build_s, single, batched, recall))
         return found
 
-    exact = run("faiss flat (exact)", FaissRetriever(), db, queries, None)
-    nlist = int(4 * np.sqrt(n))
+    def build(retriever, data):
+        start = time.perf_counter()
+        index = retriever.build(data)
+        return index, time.perf_counter() - start
+
+    flat = FaissRetriever()
+    index, build_s = build(flat, db)
+    exact = timed("faiss flat (exact)", flat, index, queries, None, build_s, n)
+    del index
+    nlist = min(1024, int(4 * np.sqrt(n)))
+    ivf = FaissRetriever(index="ivf", nlist=nlist, train_rows=min(n, 64 * nlist))
+    index, build_s = build(ivf, db)  # one build, several nprobe
     for nprobe in (8, 32):
-        ivf = FaissRetriever(index="ivf", nlist=nlist, nprobe=nprobe, train_rows=min(n, 64 * nlist))
-        run(f"ivf{nlist} nprobe {nprobe}", ivf, db, queries, exact)
+        index.nprobe = nprobe
+        timed(f"ivf{nlist} nprobe {nprobe}", ivf, index, queries, exact, build_s, n)
+    del index
     if hnsw_n > 0:
-        small, q_small = db[:hnsw_n], db[pick[pick < hnsw_n]][:n_queries]
+        small = db[:hnsw_n]
+        q_small = small[rng.integers(0, hnsw_n, n_queries)]
         q_small = q_small + 0.3 * rng.standard_normal(q_small.shape, dtype=np.float32)
-        exact_small = run("faiss flat (exact)", FaissRetriever(), small, q_small, None)
-        run("hnsw32 ef 64", FaissRetriever(index="hnsw", ef_search=64), small, q_small, exact_small)
+        index, build_s = build(flat, small)
+        exact_small = timed("faiss flat (exact)", flat, index, q_small, None, build_s, hnsw_n)
+        hnsw = FaissRetriever(index="hnsw", ef_search=64)
+        index, build_s = build(hnsw, small)
+        timed("hnsw32 ef 64", hnsw, index, q_small, exact_small, build_s, hnsw_n)
     print(f"{'index':24s}{'N':>9s}{'build s':>9s}{'single ms':>11s}{'batched ms':>12s}"
           f"{'recall@1 vs exact':>19s}")  # fmt: skip
     for name, size, build_s, single, batched, recall in rows:
@@ -133,7 +146,7 @@ def main() -> None:
     parser.add_argument("--dim", type=int, default=8448, help="HeLiOS (64,128,256) dimension")
     parser.add_argument("--queries", type=int, default=500)
     parser.add_argument("--large-n", type=int, default=1_000_000)
-    parser.add_argument("--hnsw-n", type=int, default=100_000)
+    parser.add_argument("--hnsw-n", type=int, default=50_000)
     parser.add_argument("--large-dim", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()

@@ -3,14 +3,24 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from torch import nn
 
 
-class TinyPointNet(nn.Module):
-    """Per-point MLP with BatchNorm, max pool per scan, dropout, linear head: (B,) list -> (B, D)."""
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors on a shared 2-core box: thread hand-offs cost more than the maths."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
-    def __init__(self, dim: int = 8, hidden: int = 16, dropout: float = 0.0, bn: bool = True) -> None:
+
+class TinyPointNet(nn.Module):
+    """Per-point MLP with BatchNorm, max pool, dropout, linear: (B,) list -> (B, D)."""
+
+    def __init__(self, dim: int = 8, hidden: int = 16, dropout: float = 0.0, bn: bool = True):
         super().__init__()
         self.descriptor_dim = dim
         self.point_mlp = nn.Sequential(
@@ -96,3 +106,67 @@ TOY_OVERRIDES = [
     "loss.tsap_tau=0.1",
     "model.name=tiny-test",
 ]
+
+
+def toy_run(run: str, mode: str, every: int, kill_at: int = -1) -> None:
+    """A toy training run in `run`; mode "kill" SIGKILLs itself before step kill_at + 1, "resume"
+    continues from run/last.safetensors."""
+    import os
+    import signal
+
+    from helios_lpr.config import HeliosConfig, apply_overrides
+    from helios_lpr.training.loop import TrainData, Trainer
+
+    cfg = apply_overrides(HeliosConfig(), [*TOY_OVERRIDES, f"train.checkpoint_every_steps={every}"])
+    pairs = ToyPairs(40)
+    scans = ToyScans(pairs)
+    torch.manual_seed(0)
+
+    class Killed(Trainer):
+        def train_step(self, batch: list[int]) -> dict[str, float]:
+            if mode == "kill" and self.state.global_step == kill_at:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return super().train_step(batch)
+
+    trainer = Killed(TinyPointNet(), cfg, TrainData(pairs, scans), run,
+                     toy_validator(pairs, scans), progress=False, device=torch.device("cpu"))
+    if mode == "resume":
+        trainer.resume()
+    trainer.fit()
+
+
+DDP_OVERRIDES = ["train.batch_size=8", "train.chunk_size=1", "train.epochs=2", "train.augment=true"]
+
+
+def ddp_trainer(run: str):
+    """Toy trainer for the DDP comparison: chunks of one scan, so BN statistics do not depend on
+    how the global batch is split between ranks."""
+    from helios_lpr.config import HeliosConfig, apply_overrides
+    from helios_lpr.training.loop import TrainData, Trainer
+
+    cfg = apply_overrides(HeliosConfig(), [*TOY_OVERRIDES, *DDP_OVERRIDES])
+    pairs = ToyPairs(40)
+    torch.manual_seed(0)
+    return Trainer(TinyPointNet(), cfg, TrainData(pairs, ToyScans(pairs)), run, None,
+                   progress=False, device=torch.device("cpu"))
+
+
+def ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
+    """torch.multiprocessing.spawn target: one gloo rank of a toy run; writes its losses."""
+    import json
+    import os
+
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), LOCAL_RANK=str(rank))
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        trainer = ddp_trainer(os.path.join(out_dir, "run"))
+        trainer.fit()
+        losses = [row["loss"] for row in trainer.state.step_rows]
+        weights = {k: v.tolist() for k, v in trainer.model.module.state_dict().items()}
+        with open(os.path.join(out_dir, f"rank{rank}.json"), "w") as handle:
+            json.dump({"losses": losses, "weights": weights}, handle)
+    finally:
+        dist.destroy_process_group()

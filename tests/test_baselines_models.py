@@ -16,8 +16,8 @@ AVAILABLE = [name for name in BASELINES if name in list_models()]
 SMALL: dict[str, dict] = {
     "minkloc3dv2": {"planes": (16, 32, 16, 8), "feature_size": 32},
     "pointnetvlad": {"feature_dim": 64, "clusters": 8, "output_dim": 32},
-    "logg3d": {"channels": (8, 16, 16, 16), "feature_dim": 8},
-    "casspr": {"planes": (16, 32, 16), "feature_size": 32, "point_dim": 16},
+    "logg3d": {"cr": 0.25, "feature_dim": 8},
+    "casspr": {"planes": (16, 32, 32), "feature_size": 32},
     "crossloc3d": {"channels": 16, "feature_dim": 32, "clusters": 8, "output_dim": 32},
 }
 
@@ -46,8 +46,8 @@ def test_all_baselines_are_registered():
 def test_output_shape_and_finite(model):
     name, net = model
     net.train()
-    out = net(_scans(3))
-    assert out.shape == (3, net.descriptor_dim), name
+    out = net(_scans(2, n_points=700))
+    assert out.shape == (2, net.descriptor_dim), name
     assert out.dtype == torch.float32 and torch.isfinite(out).all()
 
 
@@ -55,8 +55,8 @@ def test_every_parameter_gets_a_gradient(model):
     name, net = model
     torch.manual_seed(1)
     net.train()
-    scans = _scans(3, seed=1)
-    weights = torch.randn(3, net.descriptor_dim)
+    scans = _scans(2, n_points=700, seed=1)
+    weights = torch.randn(2, net.descriptor_dim)
     # One SGD step first: zero-initialised layers (PointNet's T-Net heads) block the gradient of the
     # layers before them only at initialisation.
     optimizer = torch.optim.SGD(net.parameters(), lr=1e-2)
@@ -69,33 +69,19 @@ def test_every_parameter_gets_a_gradient(model):
     assert all(torch.isfinite(p.grad).all() for p in net.parameters())
 
 
-def test_batch_independence_in_eval_mode(model):
+def test_eval_descriptor_ignores_batch_mates_point_order_and_sizes(model):
+    # One scan described inside a batch with a scan of another size, and alone with its points
+    # shuffled: batch independence (eval mode), point-order invariance and mixed sizes in one go.
     name, net = model
     net.eval()
-    scans = _scans(3, seed=2)
-    with torch.no_grad():
-        together = net(scans)
-        alone = torch.cat([net([s]) for s in scans])
-    torch.testing.assert_close(together, alone, rtol=1e-4, atol=1e-4, msg=name)
-
-
-def test_point_order_invariance_in_eval_mode(model):
-    name, net = model
-    net.eval()
-    scan = _scans(1, seed=3)[0]
+    other, scan = _scans(1, n_points=500, seed=2)[0], _scans(1, n_points=900, seed=3)[0]
     perm = torch.randperm(len(scan), generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
-        torch.testing.assert_close(net([scan]), net([scan[perm]]), rtol=1e-4, atol=1e-4, msg=name)
-
-
-def test_scans_of_different_sizes_batch_together(model):
-    name, net = model
-    net.eval()
-    scans = [_scans(1, n_points=600, seed=4)[0], _scans(1, n_points=1500, seed=5)[0]]
-    with torch.no_grad():
-        out = net(scans)
-        torch.testing.assert_close(out[1:], net(scans[1:]), rtol=1e-4, atol=1e-4, msg=name)
-    assert out.shape == (2, net.descriptor_dim)
+        together = net([other, scan])
+        alone = net([scan[perm]])
+    assert together.shape == (2, net.descriptor_dim)
+    torch.testing.assert_close(together[1:], alone, rtol=1e-4, atol=1e-4, msg=name)
+    assert not torch.allclose(together[0], together[1]), f"{name}: different scans, same descriptor"
 
 
 def test_empty_batch_is_rejected(model):

@@ -136,3 +136,67 @@ def test_evaluate_bad_input_exits_with_a_message(dataset, tmp_path):
     assert result.exit_code == 2 and "not found" in result.output
     result = _run("evaluate", root, "--place", "Town", "--method", "nope")
     assert result.exit_code == 2 and "unknown --method" in result.output
+
+
+class _MeanModel:
+    """Stand-in for a checkpoint's model: descriptor = mean and spread of the (/100) points."""
+
+    descriptor_dim = 6
+    training = False
+
+    def parameters(self):
+        import torch
+
+        yield torch.zeros(1)
+
+    def eval(self):
+        return self
+
+    def train(self, mode=True):
+        return self
+
+    def __call__(self, batch):
+        import torch
+
+        return torch.stack([torch.cat([p.mean(0), p.std(0)]) for p in batch])
+
+
+def test_evaluate_checkpoint_path_uses_load_model_and_describe(dataset, tmp_path, monkeypatch):
+    import helios_lpr.training.checkpoint as checkpoint
+
+    root, *_ = dataset
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "best.safetensors").write_bytes(b"")
+    loaded = []
+    monkeypatch.setattr(checkpoint, "load_model", lambda path: loaded.append(path) or _MeanModel())
+    out = tmp_path / "ck.json"
+    result = _run("evaluate", root, "--place", "Town", "--checkpoint", run, "--json", out,
+                  "--pair", "Town01-Ouster:Town02-Aeva")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert loaded == [run / "best.safetensors"]
+    assert len(json.loads(out.read_text())["pairs"][0]["recall"]) == 30
+
+
+@pytest.mark.slow
+def test_evaluate_real_checkpoint(tmp_path):
+    from helios_lpr.config import HeliosConfig
+    from helios_lpr.model import build_model
+    from helios_lpr.training.checkpoint import save_checkpoint
+
+    rng = np.random.default_rng(0)
+    root = tmp_path / "data"
+    for sensor in ("Aeva", "Ouster"):
+        stamps = 10**13 + np.arange(4, dtype=np.int64) * 10**10
+        scans = [rng.uniform(-0.5, 0.5, (8192, 4)).astype(np.float32) for _ in range(4)]
+        write_sequence(root / f"Town01-{sensor}", stamps, scans, np.zeros((4, 2)))
+    location = load_location(root, "Town")
+    om = OverlapMatrix(sp.identity(8, format="csr", dtype=np.float32), location.names, [4, 4])
+    save_overlap(root / "overlap_Town.npz", om)
+    config = HeliosConfig()
+    config.model.name = "minkloc3dv2"
+    save_checkpoint(tmp_path / "m.safetensors", build_model("minkloc3dv2"), config)
+    result = _run("evaluate", root, "--place", "Town", "--checkpoint", tmp_path / "m.safetensors",
+                  "--pair", "Town01-Ouster:Town01-Aeva", "--json", tmp_path / "o.json")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "o.json").read_text())["pairs"][0]["recall"] is None

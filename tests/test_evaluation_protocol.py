@@ -58,7 +58,7 @@ def test_inter_pair_recall_matches_hand_computation():
 def test_ties_are_broken_by_database_index():
     loc, desc, ov = _inter_case()
     # q4 = 5 is equidistant from db0 = 0 and db1 = 10: db0 comes first whatever the backend.
-    for retriever_index in ("flat",):
+    for retriever_index in ("flat", "hnsw", "ivf"):
         result = evaluate(
             desc,
             ov,

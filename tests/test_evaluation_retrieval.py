@@ -46,6 +46,13 @@ def test_ties_come_out_in_database_order_for_every_backend(rng):
     np.testing.assert_array_equal(idx, [[7, 40, 99]])
 
 
+def test_empty_query_batch_returns_empty_arrays(rng):
+    db = rng.standard_normal((50, 8)).astype(np.float32)
+    for retriever in (FaissRetriever(), BruteForceRetriever(), FaissRetriever(index="hnsw")):
+        idx, dist = retriever.search(db, np.zeros((0, 8), np.float32), 5)
+        assert idx.shape == (0, 5) and dist.shape == (0, 5)
+
+
 def test_k_larger_than_database_returns_every_row(rng):
     db = rng.standard_normal((5, 4)).astype(np.float32)
     idx, dist = FaissRetriever().search(db, db, 30)

@@ -1,4 +1,4 @@
-"""Property tests: random bytes/sizes give a valid array or ScanFormatError, never NaN or a crash."""
+"""Property tests: random bytes and sizes give a valid array or ScanFormatError, never NaN."""
 
 from __future__ import annotations
 

@@ -107,3 +107,27 @@ def test_unpickler_refuses_code_and_takes_numpy_scalars_only_when_asked(tmp_path
     (tmp_path / "cut.pickle").write_bytes(pickle.dumps(list(range(100)))[:-5])
     with pytest.raises(ValueError, match="cut.pickle: not a readable pickle"):
         load_pickle(tmp_path / "cut.pickle")
+
+
+def test_raw_helipr_sequence_pairs_scans_with_gt_by_stamp(tmp_path):
+    from helios_lpr.io import load_raw_sequence, load_scan
+
+    lidar = tmp_path / "LiDAR" / "Aeva"
+    lidar.mkdir(parents=True)
+    stamps = [T0 + 200, T0, T0 + 100]  # the last two are after the firmware change: 29-byte
+    for stamp in stamps:
+        size = 25 if stamp <= T0 else 29
+        (lidar / f"{stamp}.bin").write_bytes(bytes(size * 2))
+    gt = tmp_path / "LiDAR_GT"
+    gt.mkdir()
+    (gt / "Aeva_gt.txt").write_text("".join(f"{s} {s - T0} 0 0 0 0 0 1\n" for s in sorted(stamps)))
+    seq = load_raw_sequence(tmp_path, "Aeva")
+    assert seq.timestamps_ns.tolist() == sorted(stamps) and seq.fmt == "aeva"
+    assert seq.poses[:, 0, 3].tolist() == [0, 100, 200]
+    assert [len(load_scan(p, seq.fmt)) for p in seq.scan_paths] == [2, 2, 2]
+    (gt / "Aeva_gt.txt").write_text(f"{T0} 0 0 0 0 0 0 1\n")
+    with pytest.raises(ValueError, match="Aeva_gt.txt: no pose with the stamp of 2 scans"):
+        load_raw_sequence(tmp_path, "Aeva")
+    (lidar / "frame.bin").write_bytes(b"")
+    with pytest.raises(ValueError, match="not 19-digit ns stamps"):
+        load_raw_sequence(tmp_path, "Aeva", with_poses=False)

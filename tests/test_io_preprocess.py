@@ -169,3 +169,13 @@ def test_to_benchmark_rejects_empty_after_crop_and_non_finite(rng):
         to_benchmark(bad, rng)
     with pytest.raises(ValueError, match="shape"):
         to_benchmark(np.zeros((10, 5)), rng)
+
+
+def test_bisect_search_agrees_with_the_linear_walk(rng):
+    for n in (3000, 12000):
+        xyz = crop_range(_scan_like(rng, n))[:, :3]
+        for voxel_m in (0.6, 1.4):  # crossings below and above the 1.001 m start
+            target = count_voxels(xyz, voxel_m)
+            assert voxel_size_for(xyz, target, "bisect") == voxel_size_for(xyz, target, "linear")
+    with pytest.raises(ValueError, match="search must be"):
+        voxel_size_for(xyz, 8192, "fast")

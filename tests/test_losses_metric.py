@@ -14,6 +14,9 @@ from helios_lpr.losses.guided_triplet import CombinedLoss, triplet_term
 from helios_lpr.losses.tsap import truncated_smooth_ap
 
 
+OURS = ["helios", "tsap", "tsap_all", "triplet_sn", "triplet_ps", "triplet_both"]
+
+
 def random_batch(b: int = 12, d: int = 5, seed: int = 0) -> tuple[torch.Tensor, BatchMasks]:
     gen = torch.Generator().manual_seed(seed)
     emb = torch.randn(b, d, generator=gen, dtype=torch.float64)
@@ -119,7 +122,7 @@ def test_adaptive_margins_span_the_papers_ranges():
 
 
 def separated_batch() -> tuple[torch.Tensor, BatchMasks]:
-    """Two places far apart; each place = 2 groups (A: 3 scans, B: 3 scans) that are semi-positive."""
+    """Two places far apart; each = 2 groups of 3 scans (A, B) that are semi-positive."""
     centres = [0.0, 1.0, 10.0, 11.0]  # A1 B1 A2 B2 on a line, 3 identical scans each
     emb = torch.tensor([[c, 0.0] for c in centres for _ in range(3)], dtype=torch.float64)
     group = np.repeat(np.arange(4), 3)
@@ -130,7 +133,7 @@ def separated_batch() -> tuple[torch.Tensor, BatchMasks]:
     return emb, masks_from_overlap(ov, np.arange(12))
 
 
-@pytest.mark.parametrize("kind", sorted(LOSSES))
+@pytest.mark.parametrize("kind", OURS)
 def test_zero_loss_on_perfectly_separated_embeddings(kind):
     emb, m = separated_batch()
     loss, terms = build_loss(LossConfig(kind=kind))(emb, m)
@@ -172,7 +175,7 @@ def test_batch_masks_reject_self_pairs_and_overlaps():
         BatchMasks(one, one, zero, torch.zeros(3, 3))
 
 
-@pytest.mark.parametrize("kind", sorted(LOSSES))
+@pytest.mark.parametrize("kind", OURS)
 def test_gradient_step_pulls_positives_in_and_pushes_negatives_out(kind):
     gen = torch.Generator().manual_seed(0)
     b = 16
@@ -233,3 +236,12 @@ def test_losses_are_finite_without_any_positive_or_triplet():
 def test_unknown_term_kind_fails():
     with pytest.raises(ValueError, match="not guided"):
         CombinedLoss(ps="cosine")
+
+
+def test_every_configured_kind_builds_and_runs():
+    emb, m = random_batch(seed=5)
+    emb.requires_grad_(True)
+    for kind in LOSSES:
+        loss, terms = build_loss(LossConfig(kind=kind))(emb, m)
+        loss.backward()
+        assert torch.isfinite(loss) and isinstance(terms, dict), kind

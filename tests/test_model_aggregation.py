@@ -184,3 +184,15 @@ def test_a_scan_without_voxels_is_refused():
         SALAD(256, 8, 32, 0)(feats, batch.clamp(max=0), 2)
     with pytest.raises(ValueError, match="no voxels"):
         GeM()(feats, batch, 3)
+
+
+@pytest.mark.gpu
+def test_cuda_matches_cpu():
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    torch.manual_seed(0)
+    salad = SALAD().eval()
+    feats, batch = features([300, 40, 900])
+    reference = salad(feats, batch, 3)
+    out = salad.cuda()(feats.cuda(), batch.cuda(), 3).cpu()
+    torch.testing.assert_close(out, reference, atol=1e-4, rtol=1e-4)

@@ -218,20 +218,21 @@ def test_output_permutes_with_the_tokens(rng):
     torch.testing.assert_close(module(shuffled), module(x)[perm], atol=1e-5, rtol=1e-5)
 
 
-def test_scan_output_is_the_same_alone_or_in_a_batch(rng):
+@pytest.mark.parametrize(("stride", "level"), [(2, 0), (4, 1), (8, 2), (16, 3)])
+def test_scan_output_is_the_same_alone_or_in_a_batch(stride, level, rng):
     """Fixed window origin: a narrow-FOV scan gets the same windows with or without a wide one
-    beside it."""
+    (with other extents) beside it."""
     torch.manual_seed(0)
-    narrow = voxel_coords(lidar_like_points(rng, 3000, fov_deg=70.0), 2, 0)
-    wide = voxel_coords(lidar_like_points(rng, 3000) - [40.0, 35.0, 3.0], 2, 0)
-    module = LocalSphericalAttention(64, level=0)
+    narrow = voxel_coords(lidar_like_points(rng, 3000, fov_deg=70.0), stride, 0)
+    wide = voxel_coords(lidar_like_points(rng, 3000) - [40.0, 35.0, 3.0], stride, 0)
+    module = LocalSphericalAttention(64, level=level)
     randomize_tables(module)
-    alone = sparse(narrow, 64, 2, seed=3)
-    other = sparse(wide, 64, 2, seed=4)
+    alone = sparse(narrow, 64, stride, seed=3)
+    other = sparse(wide, 64, stride, seed=4)
     batched = SparseTensor(
         torch.cat([other.coords, alone.coords + torch.tensor([1, 0, 0, 0])]),
         torch.cat([other.feats, alone.feats]),
-        2,
+        stride,
         2,
     )
     out = module(batched)[len(wide) :]
@@ -318,3 +319,48 @@ def test_outputs_are_fp32_under_autocast(rng):
         out = module(x)
     assert out.dtype == torch.float32
     torch.testing.assert_close(out, reference, atol=0.05, rtol=0.05)  # only qkv ran in bf16
+
+
+@pytest.mark.gpu
+def test_cuda_matches_cpu(rng):
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    torch.manual_seed(0)
+    coords = torch.cat(
+        [dense_cluster_coords(rng, 1, 0), voxel_coords(lidar_like_points(rng, 3000), 2, 1)]
+    )
+    x = sparse(coords, 64, 2)
+    module = LocalSphericalAttention(64, level=0)
+    randomize_tables(module)
+    reference = module(x)
+    cuda = SparseTensor(x.coords.cuda(), x.feats.cuda(), 2, x.batch_size)
+    torch.testing.assert_close(module.cuda()(cuda).cpu(), reference, atol=1e-4, rtol=1e-4)
+
+
+def test_real_narrow_and_wide_scans_are_batch_independent(real_file):
+    """Real Avia (70 deg FOV) and KITTI scans, benchmark preprocessing, stride 2 (L1)."""
+    from helios_lpr.io import load_scan
+    from helios_lpr.io.preprocess import to_benchmark
+
+    rng = np.random.default_rng(0)
+    scans = [
+        to_benchmark(load_scan(real_file(name), fmt), rng)[:, :3] * 100.0
+        for name, fmt in [("helipr_avia/000000.bin", "avia"), ("kitti/hdl64_000000.bin", "kitti")]
+    ]
+    torch.manual_seed(0)
+    module = LocalSphericalAttention(64, level=0)
+    alone = [sparse(voxel_coords(s, 2), 64, 2, seed=i) for i, s in enumerate(scans)]
+    outputs = [module(x) for x in alone]
+    batched = SparseTensor(
+        torch.cat([alone[1].coords + torch.tensor([1, 0, 0, 0]), alone[0].coords]),
+        torch.cat([alone[1].feats, alone[0].feats]),
+        2,
+        2,
+    )
+    out = module(batched)
+    n_kitti = len(alone[1].coords)
+    assert all(torch.isfinite(o).all() for o in outputs)
+    torch.testing.assert_close(out[n_kitti:], outputs[0], atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(out[:n_kitti], outputs[1], atol=1e-6, rtol=1e-6)
+    _, spherical = module.plans(alone[0])
+    assert int(spherical.window_sizes.max()) > 1  # real attention on the real scan

@@ -118,8 +118,7 @@ def _partition(plan, first: int = 0) -> set[frozenset[int]]:
 
 
 def test_spherical_windows_of_a_scan_do_not_depend_on_other_scans(rng):
-    """Fixed origin (bug 3): the same partition of scan a, alone or after a scan b with other
-    extents."""
+    """Fixed origin (bug 3): scan a is cut the same alone or after a scan b with other extents."""
     a = torch.from_numpy(rng.integers(-15, 15, size=(300, 3)) * 2)
     b = torch.from_numpy(rng.integers(-90, -20, size=(300, 3)) * 2)
     zeros, ones = torch.zeros(300, 1, dtype=torch.int64), torch.ones(300, 1, dtype=torch.int64)
@@ -143,7 +142,7 @@ def test_rpe_rows_of_the_plan_are_query_minus_key():
     plan = cached_plan(cache, coords, CubicWindows(4.0), rpe=True)
     bucket = plan.buckets[-1]  # the three tokens share the window [4, 0, 0]: capacity 4
     assert bucket.tokens.shape == (1, 4) and bucket.valid.sum() == 3
-    rows = bucket.rpe[0, :3, :3]  # (i, j, axis) flat rows a * 47 + r_a
+    rows = plan.rpe_rows[bucket.rpe[0, :3, :3]]  # (i, j, axis) flat rows a * 47 + r_a
     per_axis = rows - torch.arange(3) * 47
     # quant: x 20 -> 0, 22 -> 12 (bin width 4 / 24); query 1 minus key 0 on x: 12 + 23 = 35
     assert per_axis[1, 0].tolist() == [35, 23, 23] and per_axis[0, 1].tolist() == [11, 23, 23]

@@ -1,4 +1,5 @@
-"""MinkFPN backbone: shapes, strides, gradients, invariances (independent of the attention module)."""
+"""MinkFPN backbone: shapes, strides, gradients, invariances (independent of the attention
+module)."""
 
 from __future__ import annotations
 
@@ -7,29 +8,16 @@ import pytest
 import torch
 from torch import nn
 
+from _model_helpers import lidar_like_scan
 from helios_lpr.model.backbone import MinkFPN
 from helios_lpr.model.helios_net import HeliosNet
 from helios_lpr.model.quantize import quantize
 from helios_lpr.model.sparse import SparseTensor, segment_mean, set_conv_algorithm
 
 
-def lidar_like_scan(rng: np.random.Generator, n: int = 2000, radius_m: float = 60.0) -> torch.Tensor:
-    """(n, 3) float32 /100 units: ground ring + walls + poles around a sensor at the origin."""
-    k = n // 3
-    r = radius_m * np.sqrt(rng.uniform(0.01, 1, k))
-    a = rng.uniform(-np.pi, np.pi, k)
-    ground = np.stack([r * np.cos(a), r * np.sin(a), np.full(k, -1.8) + rng.normal(0, 0.05, k)], 1)
-    t = rng.uniform(-radius_m, radius_m, k)
-    side = rng.choice([-12.0, 15.0], k)
-    walls = np.stack([t, side + rng.normal(0, 0.1, k), rng.uniform(-1.8, 6, k)], 1)
-    m = n - 2 * k
-    centres = rng.uniform(-radius_m / 2, radius_m / 2, (8, 2))[rng.integers(0, 8, m)]
-    poles = np.concatenate([centres + rng.normal(0, 0.2, (m, 2)), rng.uniform(-1.8, 8, (m, 1))], 1)
-    return torch.from_numpy((np.concatenate([ground, walls, poles]) / 100.0).astype(np.float32))
-
-
 class ScaledIdentityAttention(nn.Module):
-    """Stand-in for the window attention: a learnable per-channel scale (so gradients are checked)."""
+    """Stand-in for the window attention: a learnable per-channel scale (so gradients are
+    checked)."""
 
     def __init__(self, channels: int, level: int) -> None:
         super().__init__()
@@ -61,7 +49,11 @@ def _net(block: str = "sphereformer", attention: str = "local+expansion") -> Hel
 @pytest.fixture(scope="module")
 def scans() -> list[torch.Tensor]:
     rng = np.random.default_rng(1)
-    return [lidar_like_scan(rng, 2500), lidar_like_scan(rng, 1500, radius_m=30.0), lidar_like_scan(rng, 800)]
+    return [
+        lidar_like_scan(rng, 2500),
+        lidar_like_scan(rng, 1500, radius_m=30.0),
+        lidar_like_scan(rng, 800),
+    ]
 
 
 def test_backbone_levels_strides_and_channels(scans):
@@ -70,9 +62,13 @@ def test_backbone_levels_strides_and_channels(scans):
     out = backbone(x)
     assert out.stride == 4 and out.feats.shape[1] == 256
     expected = torch.unique(torch.div(x.coords[:, 1:], 4, rounding_mode="floor") * 4 + 0, dim=0)
-    assert out.coords.shape[0] == torch.unique(
-        torch.cat([x.coords[:, :1], torch.div(x.coords[:, 1:], 4, rounding_mode="floor")], 1), dim=0
-    ).shape[0]
+    assert (
+        out.coords.shape[0]
+        == torch.unique(
+            torch.cat([x.coords[:, :1], torch.div(x.coords[:, 1:], 4, rounding_mode="floor")], 1),
+            dim=0,
+        ).shape[0]
+    )
     assert expected.shape[0] <= out.coords.shape[0]
     assert bool((out.coords[:, 1:] % 4 == 0).all())
     assert bool(torch.isfinite(out.feats).all())
@@ -82,7 +78,12 @@ def test_attention_sits_in_four_blocks_and_two_laterals():
     net = _net()
     attentions = [m for m in net.modules() if isinstance(m, ScaledIdentityAttention)]
     assert [(a.scale.numel(), a.level) for a in attentions] == [
-        (64, 0), (128, 1), (64, 2), (32, 3), (256, 2), (256, 1)
+        (64, 0),
+        (128, 1),
+        (64, 2),
+        (32, 3),
+        (256, 2),
+        (256, 1),
     ]
 
 
@@ -93,14 +94,18 @@ def test_parameter_count_of_the_backbone_matches_network_md():
     assert 2.5e6 < n < 3.7e6
 
 
-@pytest.mark.parametrize("block,attention", [("sphereformer", "local+expansion"), ("sphereformer", "none"),
-                                             ("eca", "none")])
+@pytest.mark.parametrize(
+    "block,attention",
+    [("sphereformer", "local+expansion"), ("sphereformer", "none"), ("eca", "none")],
+)
 def test_every_parameter_receives_a_gradient(scans, block, attention):
     net = _net(block, attention).train()
     out = net(scans[:2])
     assert out.shape == (2, 16) and bool(torch.isfinite(out).all())
     (out * torch.randn_like(out)).sum().backward()
-    missing = [n for n, p in net.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
+    missing = [
+        n for n, p in net.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)
+    ]
     assert not missing
 
 

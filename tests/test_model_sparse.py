@@ -32,7 +32,9 @@ def _random_sparse(
     cells = GRID // stride
     flat = torch.randperm(batch_size * cells**3, generator=gen)[:n]
     b, rest = flat // cells**3, flat % cells**3
-    xyz = torch.stack([rest // cells**2, (rest // cells) % cells, rest % cells], dim=1) * stride + low
+    xyz = (
+        torch.stack([rest // cells**2, (rest // cells) % cells, rest % cells], dim=1) * stride + low
+    )
     coords = keys_to_coords(torch.sort(coords_to_keys(torch.cat([b[:, None], xyz], dim=1))).values)
     feats = torch.randn(coords.shape[0], channels, generator=gen, dtype=torch.float64)
     return SparseTensor(coords, feats, stride=stride, batch_size=batch_size)
@@ -52,7 +54,8 @@ def _dense_at(dense: torch.Tensor, x: SparseTensor, low: int, stride: int) -> to
 
 
 def _conv3d_weight(conv: SparseConv | SparseConvTranspose, k: int) -> torch.Tensor:
-    """(K, C_in, C_out) sparse weight -> (C_out, C_in, k, k, k) dense weight (offset order x, y, z)."""
+    """(K, C_in, C_out) sparse weight -> (C_out, C_in, k, k, k) dense weight (offset order x, y,
+    z)."""
     w = conv.weight.detach()
     return w.permute(2, 1, 0).reshape(w.shape[2], w.shape[1], k, k, k)
 
@@ -95,10 +98,13 @@ def test_strided_conv_equals_dense_conv3d_k2_s2(algorithm, stride):
     assert out.stride == 2 * stride
     assert bool((out.coords[:, 1:] % (2 * stride) == 0).all())
     dense = F.conv3d(_to_dense(x, -4, GRID // stride), _conv3d_weight(conv, 2), stride=2)
-    # Every parent occupied in the sparse output is a non-empty 2x2x2 block of the dense grid and v.v.
+    # Every parent occupied in the sparse output is a non-empty 2x2x2 block of the dense grid and
+    # v.v.
     occupied = F.max_pool3d(_to_dense(x, -4, GRID // stride).abs().sum(1, keepdim=True), 2) > 0
     assert int(occupied.sum()) == out.coords.shape[0]
-    torch.testing.assert_close(out.feats, _dense_at(dense, out, -4, 2 * stride), rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(
+        out.feats, _dense_at(dense, out, -4, 2 * stride), rtol=1e-10, atol=1e-10
+    )
 
 
 def test_parent_of_negative_coordinate_uses_floor():
@@ -231,15 +237,21 @@ def test_dense_grid_and_sorted_search_give_the_same_kernel_map(monkeypatch):
 
 
 def test_transposed_conv_onto_a_tensor_not_made_by_its_down_conv():
-    # Coarse voxels given independently (a superset of the parents, in another order): looked up by key.
+    # Coarse voxels given independently (a superset of the parents, in another order): looked up by
+    # key.
     fine = SparseTensor(torch.tensor([[0, 1, 0, 0], [0, 3, 2, 0]]), torch.zeros(2, 1), 1, 1)
-    coarse = SparseTensor(torch.tensor([[0, 2, 2, 0], [0, 4, 4, 4], [0, 0, 0, 0]]),
-                          torch.tensor([[1.0], [5.0], [2.0]]), 2, 1)
+    coarse = SparseTensor(
+        torch.tensor([[0, 2, 2, 0], [0, 4, 4, 4], [0, 0, 0, 0]]),
+        torch.tensor([[1.0], [5.0], [2.0]]),
+        2,
+        1,
+    )
     tconv = SparseConvTranspose(1, 1)
     with torch.no_grad():
         tconv.weight.copy_(torch.arange(8.0).view(8, 1, 1))
     out = tconv(coarse, fine)
-    # (1, 0, 0) is offset 4 of parent (0, 0, 0) (feature 2); (3, 2, 0) is offset 4 of (2, 2, 0) (feature 1).
+    # (1, 0, 0) is offset 4 of parent (0, 0, 0) (feature 2); (3, 2, 0) is offset 4 of (2, 2, 0)
+    # (feature 1).
     assert out.feats[:, 0].tolist() == [8.0, 4.0]
     with pytest.raises(ValueError, match="no parent"):
         tconv(SparseTensor(coarse.coords[1:2], coarse.feats[1:2], 2, 1), fine)

@@ -1,4 +1,5 @@
-"""Sensor ray patterns against SENSORS.md: beams, elevations, FOV bounds, timing, the Avia rosette."""
+"""Sensor ray patterns against SENSORS.md: beams, elevations, FOV bounds, timing, the Avia
+rosette."""
 
 from __future__ import annotations
 
@@ -27,8 +28,14 @@ def test_embedded_os2_128_table_equals_the_calibration_json(real_file):
 
 @pytest.mark.parametrize(
     ("name", "channels", "emitted"),
-    [("Ouster", 128, 131_072), ("Velodyne", 16, 28_800), ("Avia", 6, 24_000), ("Aeva", 64, 128_000),
-     ("OS1", 64, 65_536), ("HDL64", 64, 133_312)],
+    [
+        ("Ouster", 128, 131_072),
+        ("Velodyne", 16, 28_800),
+        ("Avia", 6, 24_000),
+        ("Aeva", 64, 128_000),
+        ("OS1", 64, 65_536),
+        ("HDL64", 64, 133_312),
+    ],
 )
 def test_pattern_has_the_sensor_channels_and_slots(name, channels, emitted, rng):
     sensor = get_sensor(name)
@@ -44,11 +51,16 @@ def test_pattern_stays_inside_the_documented_fov(name, rng):
     sensor = get_sensor(name)
     az, el = _az_el_deg(sensor.pattern(rng).directions)
     lo, hi = sensor.fov_elevation_deg
-    tol = 0.3 if name != "Avia" else 0.6  # Ouster azimuth offsets tilt rays a little; Avia model +-0.5 deg
+    tol = (
+        0.3 if name != "Avia" else 0.6
+    )  # Ouster azimuth offsets tilt rays a little; Avia model +-0.5 deg
     assert el.min() >= lo - tol and el.max() <= hi + tol
     assert el.min() <= lo + 1.0 and el.max() >= hi - 1.0  # and fills it
     if not sensor.spinning:
-        assert az.min() >= sensor.fov_azimuth_deg[0] - tol and az.max() <= sensor.fov_azimuth_deg[1] + tol
+        assert (
+            az.min() >= sensor.fov_azimuth_deg[0] - tol
+            and az.max() <= sensor.fov_azimuth_deg[1] + tol
+        )
 
 
 def test_ouster_elevations_are_the_beam_table():
@@ -84,10 +96,18 @@ def test_aeva_lines_follow_the_table_and_sweep_timing():
 def test_avia_rosette_matches_the_reference_pattern_statistics():
     pattern = avia_pattern(0.0)
     az, el = _az_el_deg(pattern.directions)
-    assert abs(az).max() == pytest.approx(35.3, abs=0.6) and abs(el).max() == pytest.approx(38.3, abs=0.7)
+    assert abs(az).max() == pytest.approx(35.3, abs=0.6) and abs(el).max() == pytest.approx(
+        38.3, abs=0.7
+    )
     assert not np.any((np.abs(az) > 30) & (np.abs(el) > 30))  # empty corners
     laser0 = pattern.channel == 5
-    step = np.rad2deg(np.arccos(np.clip((pattern.directions[laser0][1:] * pattern.directions[laser0][:-1]).sum(1), -1, 1)))
+    step = np.rad2deg(
+        np.arccos(
+            np.clip(
+                (pattern.directions[laser0][1:] * pattern.directions[laser0][:-1]).sum(1), -1, 1
+            )
+        )
+    )
     assert np.median(step) == pytest.approx(0.40, abs=0.05)
     off = np.rad2deg(np.arccos(pattern.directions[:, 0]))
     centre = np.count_nonzero(off <= 5) / (np.pi * 25)
@@ -96,13 +116,18 @@ def test_avia_rosette_matches_the_reference_pattern_statistics():
 
 
 def test_avia_frame_coverage_against_integration_time():
-    """SENSORS.md 4: 0.1 s covers ~80 % of the 1-degree cells that 4 s cover (59 % of 0.5-degree cells)."""
+    """SENSORS.md 4: 0.1 s covers ~80 % of the 1-degree cells that 4 s cover (59 % of 0.5-degree
+    cells)."""
     union = avia_pattern(0.0, duration_s=4.0)
     frame = avia_pattern(0.0)
     for cell, expected in ((1.0, 0.805), (0.5, 0.59)):
-        def cells(p):
+
+        def cells(p, cell=cell):
             az, el = _az_el_deg(p.directions)
-            return set(zip(np.floor(az / cell).astype(int), np.floor(el / cell).astype(int)))
+            return set(
+                zip(np.floor(az / cell).astype(int), np.floor(el / cell).astype(int), strict=True)
+            )
+
         assert len(cells(frame)) / len(cells(union)) == pytest.approx(expected, abs=0.06)
 
 
@@ -126,7 +151,9 @@ def test_avia_model_fits_a_real_frame_with_a_searched_tau(real_file):
     sub = np.random.default_rng(0).choice(len(offset), 400, replace=False)
 
     def error(tau: np.ndarray) -> np.ndarray:  # (T,) candidate taus -> median error in sine space
-        s = np.stack([avia_sine_space(t + offset[sub])[np.arange(len(sub)), laser[sub]] for t in tau])
+        s = np.stack(
+            [avia_sine_space(t + offset[sub])[np.arange(len(sub)), laser[sub]] for t in tau]
+        )
         return np.median(np.abs(s - observed[sub]), axis=1)
 
     coarse = np.arange(0.0, AVIA_PERIOD_S, 2e-4)

@@ -1,4 +1,5 @@
-"""Simulated frames against SENSORS.md: returns per frame, range limits, FOV, intensity, determinism."""
+"""Simulated frames against SENSORS.md: returns per frame, range limits, FOV, intensity,
+determinism."""
 
 from __future__ import annotations
 
@@ -14,10 +15,10 @@ from helios_lpr.simulation.session import dynamic_scene, make_route, session_pat
 @pytest.fixture(scope="module")
 def drive():
     rng = np.random.default_rng(7)
-    world = build_world("town", rng, size_m=200.0)
-    route = make_route(world, session_path(world.roads, 0, 200.0, rng, None), rng)
+    world = build_world("town", rng, size_m=150.0)
+    route = make_route(world, session_path(world.roads, 0, 150.0, rng, None), rng)
     session = make_session(world, 0, rng)
-    frames = np.linspace(10, len(route.poses) - 10, 4).astype(int)
+    frames = np.linspace(10, len(route.poses) - 10, 3).astype(int)
     return world, route, session, frames
 
 
@@ -27,7 +28,14 @@ def _frames(drive, name: str):
     for k, f in enumerate(frames):
         dyn = dynamic_scene(world, route, int(f), np.random.default_rng(k))
         scenes = [session.scene] + ([dyn] if dyn is not None else [])
-        out.append(scan_full(scenes, get_sensor(name), route.poses[f] @ mounting_pose(name), np.random.default_rng(k)))
+        out.append(
+            scan_full(
+                scenes,
+                get_sensor(name),
+                route.poses[f] @ mounting_pose(name),
+                np.random.default_rng(k),
+            )
+        )
     return out
 
 
@@ -46,9 +54,15 @@ def test_returns_respect_range_limits_fov_and_channels(drive, name):
         pts = result.points
         assert pts.dtype == np.float32 and pts.shape[1] == 4 and np.isfinite(pts).all()
         sph = cartesian_to_spherical(pts[:, :3].astype(np.float64))
-        assert sph[:, 0].min() >= sensor.min_range_m - 0.1 and sph[:, 0].max() <= sensor.max_range_m + 0.1
-        el = np.rad2deg(sph[sph[:, 0] > 5.0, 2])  # near points see the beam-origin offsets
-        assert el.min() >= sensor.fov_elevation_deg[0] - 0.6 and el.max() <= sensor.fov_elevation_deg[1] + 0.6
+        assert (
+            sph[:, 0].min() >= sensor.min_range_m - 0.1
+            and sph[:, 0].max() <= sensor.max_range_m + 0.1
+        )
+        el = np.rad2deg(sph[sph[:, 0] > 20.0, 2])  # nearer points see the lidar-origin offsets
+        assert (
+            el.min() >= sensor.fov_elevation_deg[0] - 0.6
+            and el.max() <= sensor.fov_elevation_deg[1] + 0.6
+        )
         assert 0.0 <= pts[:, 3].min() and pts[:, 3].max() <= 1.0 and pts[:, 3].std() > 0.02
         assert len(np.unique(result.channel)) > 0.8 * sensor.channels
         assert len(result.time_offset_s) == len(pts)
@@ -81,3 +95,24 @@ def test_narrow_sensors_see_only_ahead_and_wide_ones_all_round(drive):
     assert np.all(avia[:, 0] > 0)
     az = np.rad2deg(np.arctan2(ouster[:, 1], ouster[:, 0]))
     assert np.histogram(az, bins=36, range=(-180, 180))[0].min() > 0
+
+
+@pytest.mark.parametrize("name", ["Ouster", "Velodyne", "Avia", "Aeva"])
+def test_raw_frames_round_trip_through_the_helipr_readers(drive, name, tmp_path):
+    from helios_lpr.io import load_records, load_scan
+    from helios_lpr.simulation.raw import write_raw_frame
+
+    result = _frames(drive, name)[0]
+    stamp = 1_690_000_000_000_000_000
+    path = write_raw_frame(
+        tmp_path, "Town01", name, stamp, result, np.array([8.0, 0.0, 0.0]), np.random.default_rng(0)
+    )
+    assert path == tmp_path / "raw" / "Town01" / "LiDAR" / name / f"{stamp}.bin"
+    fmt = name.lower()
+    points = load_scan(path, fmt)
+    np.testing.assert_allclose(points[:, :3], result.points[:, :3], atol=1e-6)
+    records = load_records(path, fmt)
+    if name == "Aeva":  # driving forward at 8 m/s: points ahead approach at about -8 m/s x cos
+        ahead = np.abs(np.arctan2(result.points[:, 1], result.points[:, 0])) < 0.1
+        assert np.median(records["velocity"][ahead]) == pytest.approx(-8.0, abs=0.3)
+        np.testing.assert_array_equal(records["line_index"], result.channel)

@@ -42,7 +42,9 @@ def test_same_seed_same_world_and_new_seed_new_world():
     c = build_world("roundabout", np.random.default_rng(4), size_m=150.0)
     np.testing.assert_array_equal(a.static.vertices, b.static.vertices)
     assert len(a.buildings) == len(b.buildings)
-    assert a.static.vertices.shape != c.static.vertices.shape or not np.allclose(a.static.vertices, c.static.vertices)
+    assert a.static.vertices.shape != c.static.vertices.shape or not np.allclose(
+        a.static.vertices, c.static.vertices
+    )
 
 
 def test_unknown_place_kind_is_rejected():
@@ -54,7 +56,9 @@ def test_sessions_move_parked_cars_and_keep_the_static_world(town):
     s0 = make_session(town, 0, np.random.default_rng(10))
     s1 = make_session(town, 1, np.random.default_rng(11))
     n_static = len(town.static)
-    np.testing.assert_array_equal(s0.parts.vertices[: len(town.static.vertices)], town.static.vertices)
+    np.testing.assert_array_equal(
+        s0.parts.vertices[: len(town.static.vertices)], town.static.vertices
+    )
     cars0 = s0.parts.vertices[s0.parts.faces[s0.parts.material == Material.CAR]].mean(1)[:, :2]
     cars1 = s1.parts.vertices[s1.parts.faces[s1.parts.material == Material.CAR]].mean(1)[:, :2]
     assert len(cars0) > 0 and len(cars1) > 0
@@ -85,7 +89,9 @@ def test_route_poses_are_rigid_and_follow_the_terrain(town):
     rng = np.random.default_rng(0)
     route = make_route(town, session_path(town.roads, 0, 120.0, rng, None), rng)
     rot = route.poses[:, :3, :3]
-    np.testing.assert_allclose(rot @ np.swapaxes(rot, 1, 2), np.broadcast_to(np.eye(3), rot.shape), atol=1e-9)
+    np.testing.assert_allclose(
+        rot @ np.swapaxes(rot, 1, 2), np.broadcast_to(np.eye(3), rot.shape), atol=1e-9
+    )
     xyz = route.positions_m
     np.testing.assert_allclose(xyz[:, 2], town.terrain.height(xyz[:, 0], xyz[:, 1]), atol=1e-9)
     step = np.linalg.norm(np.diff(xyz[:, :2], axis=0), axis=1)
@@ -95,8 +101,12 @@ def test_route_poses_are_rigid_and_follow_the_terrain(town):
 def test_porous_faces_let_about_their_share_of_rays_through():
     mb = MeshBuilder(np.random.default_rng(0))
     screen = np.array([[10.0, -25, -25], [10.0, 25, -25], [10.0, 25, 25], [10.0, -25, 25]])
-    mb.add(screen, np.array([[0, 1, 2], [0, 2, 3]]), Material.VEGETATION, pass_prob=0.5)  # one leafy layer
-    mb.box([20.0, 0.0, 0.0], [0.1, 50.0, 50.0], 0.0, Material.FENCE, pass_prob=0.5)  # two faces: 0.25 pass
+    mb.add(
+        screen, np.array([[0, 1, 2], [0, 2, 3]]), Material.VEGETATION, pass_prob=0.5
+    )  # one leafy layer
+    mb.box(
+        [20.0, 0.0, 0.0], [0.1, 50.0, 50.0], 0.0, Material.FENCE, pass_prob=0.5
+    )  # two faces: 0.25 pass
     mb.box([30.0, 0.0, 0.0], [0.1, 50.0, 50.0], 0.0, Material.BUILDING)  # wall behind
     scene = Scene(mb.build())
     n = 20_000
@@ -104,5 +114,9 @@ def test_porous_faces_let_about_their_share_of_rays_through():
     hits = cast([scene], np.zeros((n, 3)), directions, np.random.default_rng(1))
     assert np.mean(hits.distance_m > 15.0) == pytest.approx(0.5, abs=0.03)
     assert np.mean(hits.distance_m > 25.0) == pytest.approx(0.125, abs=0.02)
-    assert set(np.unique(hits.material).tolist()) == {Material.VEGETATION, Material.FENCE, Material.BUILDING}
+    assert set(np.unique(hits.material).tolist()) == {
+        Material.VEGETATION,
+        Material.FENCE,
+        Material.BUILDING,
+    }
     np.testing.assert_allclose(hits.cos_incidence, 1.0, atol=1e-5)

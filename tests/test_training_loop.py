@@ -1,4 +1,4 @@
-"""Training loop: run folder, metrics, schedule, best/last checkpoints, load_model, budget, resume."""
+"""Training loop: run folder, metrics, schedule, best/last, load_model, time budget, resume."""
 
 from __future__ import annotations
 
@@ -10,12 +10,21 @@ from pathlib import Path
 
 import pytest
 import torch
-from _training_helpers import TOY_OVERRIDES, TinyPointNet, ToyPairs, ToyScans, toy_validator
 
+from _training_helpers import (
+    TOY_OVERRIDES,
+    TinyPointNet,
+    ToyPairs,
+    ToyScans,
+    one_thread,  # noqa: F401  (autouse fixture)
+    toy_run,
+    toy_validator,
+)
 from helios_lpr.config import HeliosConfig, apply_overrides, load_config
 from helios_lpr.model import registry
 from helios_lpr.training.checkpoint import load_model, read_checkpoint, save_checkpoint
 from helios_lpr.training.loop import TrainData, Trainer
+from helios_lpr.training.sampler import PairBatchSampler
 
 TESTS = Path(__file__).resolve().parent
 
@@ -66,10 +75,13 @@ def test_fit_writes_the_run_folder_and_follows_the_schedule(tmp_path, monkeypatc
 
 
 def test_training_reduces_the_loss(tmp_path):
-    trainer = make_trainer(tmp_path / "run", ["train.epochs=6", "train.milestones=[10]",
-                                              "train.lr=3e-3"], validate=False)
+    # Without augmentation the toy task is learnt in a few dozen steps (AR@1 about 0.2 -> 0.75).
+    trainer = make_trainer(tmp_path / "run", ["train.epochs=30", "train.milestones=[100]",
+                                              "train.lr=3e-3", "train.batch_size=16",
+                                              "train.chunk_size=8", "train.augment=false"])
     rows = trainer.fit()
-    assert rows[-1]["loss"] < 0.8 * rows[0]["loss"]
+    assert rows[-1]["loss"] < 0.7 * rows[0]["loss"]
+    assert rows[-1]["val_ar1"] > rows[0]["val_ar1"] + 0.3
 
 
 def test_time_budget_stops_mid_epoch_and_resume_finishes(tmp_path):
@@ -101,49 +113,37 @@ def test_load_model_rejects_foreign_files(tmp_path):
 
 
 RESUME_SCRIPT = """
-import os, signal, sys
+import sys
 sys.path.insert(0, {tests!r})
 import torch
 torch.set_num_threads(1)
-from _training_helpers import TOY_OVERRIDES, TinyPointNet, ToyPairs, ToyScans, toy_validator
-from helios_lpr.config import HeliosConfig, apply_overrides
-from helios_lpr.training.loop import TrainData, Trainer
-
-run, mode = sys.argv[1], sys.argv[2]
-cfg = apply_overrides(HeliosConfig(), TOY_OVERRIDES)
-pairs = ToyPairs(40)
-scans = ToyScans(pairs)
-torch.manual_seed(0)
-
-class Killed(Trainer):
-    def train_step(self, batch):
-        if mode == "kill" and self.state.global_step == 8:  # checkpoint at 6; steps 7-8 lost
-            os.kill(os.getpid(), signal.SIGKILL)
-        return super().train_step(batch)
-
-t = Killed(TinyPointNet(), cfg, TrainData(pairs, scans), run, toy_validator(pairs, scans),
-           progress=False, device=torch.device("cpu"))
-if mode == "resume":
-    t.resume()
-t.fit()
+from _training_helpers import toy_run
+toy_run(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
 """
 
 
 def test_sigkill_mid_epoch_then_resume_equals_an_uninterrupted_run(tmp_path):
     script = tmp_path / "run_toy.py"
-    script.write_text(RESUME_SCRIPT.format(tests=str(TESTS)))
+    script.write_text(RESUME_SCRIPT.replace("{tests!r}", repr(str(TESTS))))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # Checkpoint at step L0 + 2 (inside epoch 2), killed two steps later: work after it is lost.
+    sampler = PairBatchSampler(ToyPairs(40), 8, seed=0)
+    first, second = len(sampler.batches(0)), len(sampler.batches(1))
+    assert second >= 5
+    every, kill_at = first + 2, first + 4
 
     def run(folder: Path, mode: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, str(script), str(folder), mode], env=env,
-                              capture_output=True, text=True, timeout=240)
+        args = [sys.executable, str(script), str(folder), mode, str(every), str(kill_at)]
+        return subprocess.run(args, env=env, capture_output=True, text=True, timeout=240)
 
     full, broken = tmp_path / "full", tmp_path / "broken"
-    assert run(full, "full").returncode == 0
+    toy_run(str(full), "full", every)  # in this process (one thread, like the subprocesses)
     killed = run(broken, "kill")
     assert killed.returncode == -9, killed.stderr
     _, _, state = read_checkpoint(broken / "last.safetensors")
-    assert state["loop"]["global_step"] == 6 and state["sampler"]["position"] > 0  # mid-epoch
+    assert state["loop"]["global_step"] == every and state["sampler"] == {
+        "seed": 0, "epoch": 1, "position": 2
+    }  # mid-epoch
     resumed = run(broken, "resume")
     assert resumed.returncode == 0, resumed.stderr
     a, _, _ = read_checkpoint(full / "last.safetensors")

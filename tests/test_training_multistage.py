@@ -5,10 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from _training_helpers import TinyPointNet, ToyPairs, ToyScans
 
-from helios_lpr.losses import build_loss, masks_from_overlap
+from _training_helpers import (
+    TinyPointNet,
+    ToyPairs,
+    ToyScans,
+    one_thread,  # noqa: F401  (autouse fixture)
+)
 from helios_lpr.config import LossConfig
+from helios_lpr.losses import build_loss, masks_from_overlap
 from helios_lpr.training.multistage import frozen_batchnorm_stats, multistage_step
 
 

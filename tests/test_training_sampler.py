@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _training_helpers import ToyPairs
 
+from _training_helpers import (
+    ToyPairs,
+    one_thread,  # noqa: F401  (autouse fixture)
+)
 from helios_lpr.training.augmentation import (
     AugmentConfig,
     augment_batch,

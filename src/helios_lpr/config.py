@@ -29,9 +29,10 @@ class DataConfig(Section):
 
 
 class SimConfig(Section):
-    preset: Literal["tiny", "demo", "paper"] = "demo"
-    seed: int = 0
-    write_raw: bool = False  # also write full-resolution scans in the HeLiPR raw record formats
+    preset: Literal["tiny", "demo", "paper"] = "demo"  # sizes: helios_lpr/simulation/presets.py
+    seed: int = 0  # held-out seeds give new worlds of the same kinds
+    write_raw: bool = False  # also write full-resolution HeLiPR raw frames under raw/
+    workers: int = Field(1, ge=1)  # places simulated in parallel (same files for any value)
 
 
 class OverlapConfig(Section):

@@ -184,8 +184,7 @@ def count_voxels(xyz: np.ndarray, voxel_m: float) -> int:
 
 
 def voxel_centroids(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """(N, C>=3) points -> (V, C) per-voxel means of every column (xyz centroid, mean intensity,
-    ...).
+    """(N, C>=3) points -> (V, C) per-voxel means of every column (centroid, mean intensity...).
 
     Voxels are ``floor(p / voxel_m)``; rows come out in ascending voxel-key order (deterministic).
     Means are computed in float64 and returned as float64.

@@ -1,1 +1,104 @@
-"""`helios describe` (not written yet)."""
+"""`helios describe`: global descriptors for scan files, saved to an .npz."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from helios_lpr.cli.app import app, fail
+
+
+def _load_model(spec: str, device: str):
+    """A checkpoint (file, or run folder with best/last.safetensors) or a registry name
+    (untrained)."""
+    path = Path(spec)
+    if path.exists():
+        if path.is_dir():
+            found = [
+                path / n for n in ("best.safetensors", "last.safetensors") if (path / n).is_file()
+            ]
+            if not found:
+                raise ValueError(f"{path}: no best.safetensors or last.safetensors in this folder")
+            path = found[0]
+        from helios_lpr.training.checkpoint import load_model
+
+        return load_model(path, device=device), str(path), False
+    from helios_lpr.model import build_model, list_models
+
+    if spec not in list_models():
+        raise ValueError(
+            f"--model {spec!r} is neither an existing checkpoint nor a model name "
+            f"({', '.join(list_models())})"
+        )
+    return build_model(spec).to(device), spec, True
+
+
+@app.command("describe")
+def describe_cmd(
+    files: list[Path] = typer.Argument(..., help="Scan files to describe.", show_default=False),
+    model: str = typer.Option(
+        "helios-s", "--model", help="Checkpoint (.safetensors or run folder) or a model name."
+    ),
+    fmt: str = typer.Option(
+        "benchmark", "--fmt", help="Scan format for load_scan: benchmark, avia, aeva, kitti, ..."
+    ),
+    out: Path = typer.Option(Path("descriptors.npz"), "--out", help="Output .npz file."),
+    batch_size: int = typer.Option(16, "--batch-size", min=1, help="Scans per forward pass."),
+    device: str = typer.Option("cpu", "--device", help="torch device, e.g. cpu or cuda."),
+    preprocess: bool = typer.Option(
+        True,
+        "--preprocess/--no-preprocess",
+        help="Benchmark preprocessing (crop 100 m, 8192 points); ready scans pass unchanged.",
+    ),
+    seed: int = typer.Option(
+        0, "--seed", help="Seed of the padding draw for clouds under 8192 points."
+    ),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Compute one global descriptor per scan and write them to an .npz.
+
+    The file holds `descriptors` (N, D) float32, `paths` (N,) and `model`. Scans are read with
+    `load_scan(path, fmt)` (metres) and preprocessed as the benchmark does.
+
+    Examples:\n
+      helios describe run/test/Roundabout01-Aeva/LiDAR/*.bin --model
+      runs/helios-s/best.safetensors\n
+      helios describe scan.bin --fmt kitti --model helios --out kitti_desc.npz\n
+      helios describe a.bin b.bin --fmt avia --model runs/latest --device cuda --batch-size 64
+    """
+    import numpy as np
+
+    from helios_lpr import describe
+    from helios_lpr.io import load_scan
+
+    try:
+        net, label, untrained = _load_model(model, device)
+    except (ValueError, OSError) as exc:
+        fail(str(exc))
+    if untrained:
+        typer.secho(
+            f"note: {label} has random (untrained) weights", fg=typer.colors.YELLOW, err=True
+        )
+    scans = []
+    for path in files:
+        try:
+            scans.append(load_scan(path, fmt))
+        except (ValueError, OSError) as exc:  # ScanFormatError is a ValueError
+            fail(f"{path}: {exc}")
+    try:
+        descriptors = describe(
+            net,
+            scans,
+            batch_size=batch_size,
+            device=device,
+            preprocess=preprocess,
+            rng=np.random.default_rng(seed),
+            progress=progress,
+            sources=[str(p) for p in files],
+        )
+    except ValueError as exc:
+        fail(str(exc))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(out, descriptors=descriptors, paths=np.array([str(p) for p in files]), model=label)
+    typer.echo(f"wrote {descriptors.shape[0]} x {descriptors.shape[1]} descriptors to {out}")

@@ -11,15 +11,29 @@ from helios_lpr.cli.app import app, fail
 
 @app.command("simulate")
 def simulate_cmd(
-    out: Path = typer.Option(..., "--out", help="Dataset root to write (or the picture folder with --preview)."),
-    preset: str = typer.Option("demo", "--preset", help="tiny | demo | paper (sizes in simulation/presets.py)."),
-    seed: int = typer.Option(0, "--seed", help="World seed; held-out seeds give new worlds of the same kinds."),
+    out: Path = typer.Option(
+        ..., "--out", help="Dataset root to write (or the picture folder with --preview)."
+    ),
+    preset: str = typer.Option(
+        "demo", "--preset", help="tiny | demo | paper (sizes in simulation/presets.py)."
+    ),
+    seed: int = typer.Option(
+        0, "--seed", help="World seed; held-out seeds give new worlds of the same kinds."
+    ),
     workers: int = typer.Option(1, "--workers", help="Places simulated in parallel processes."),
-    preview: bool = typer.Option(False, "--preview", help="Only render PNG previews of the first place."),
-    place: str | None = typer.Option(None, "--place", help="Place to preview (default: the first)."),
+    preview: bool = typer.Option(
+        False, "--preview", help="Only render PNG previews of the first place."
+    ),
+    place: str | None = typer.Option(
+        None, "--place", help="Place to preview (default: the first)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    raw: bool = typer.Option(
+        False, "--raw", help="Also write full-resolution HeLiPR raw frames under raw/."
+    ),
 ) -> None:
-    """Simulate four heterogeneous LiDARs (Ouster OS2-128, Velodyne VLP-16, Livox Avia, Aeva) driving
+    """Simulate four heterogeneous LiDARs (Ouster OS2-128, Velodyne VLP-16, Livox Avia, Aeva)
+    driving
     several sessions through procedural places, written in the HeLiPR benchmark layout.
 
     Examples:\n
@@ -45,7 +59,9 @@ def simulate_cmd(
             return
         from helios_lpr.simulation import simulate
 
-        root = simulate(preset, out, seed=seed, progress=progress, workers=workers)
+        root = simulate(
+            preset, out, seed=seed, progress=progress, workers=workers, write_raw=raw or None
+        )
     except (OSError, ValueError) as exc:
         fail(str(exc))
     typer.echo(f"wrote {root / 'dataset.json'}")

@@ -1,1 +1,92 @@
-"""`helios train` (not written yet)."""
+"""`helios train`: train a model on a simulated or benchmark dataset root (train/ + val/ splits)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from helios_lpr.cli.app import app, fail
+
+
+@app.command("train")
+def train_cmd(
+    data: Path | None = typer.Option(
+        None,
+        "--data",
+        help="Dataset root with train/ (and val/) splits; default: the resumed run's.",
+    ),
+    out: Path | None = typer.Option(None, "--out", help="Run folder to create (RUN)."),
+    model: str | None = typer.Option(None, "--model", help="Model name, e.g. helios-s, helios."),
+    epochs: int | None = typer.Option(None, "--epochs", help="Number of epochs (train.epochs)."),
+    max_minutes: float | None = typer.Option(
+        None, "--max-minutes", help="Wall-clock budget; the run stops cleanly at the next step."
+    ),
+    config: Path | None = typer.Option(None, "--config", help="YAML config to start from."),
+    set_: list[str] = typer.Option([], "--set", help="Override, e.g. --set train.lr=3e-4"),
+    resume: Path | None = typer.Option(
+        None, "--resume", help="Continue the run in this folder from its last.safetensors."
+    ),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
+) -> None:
+    """Train with multistage backprop, validate AR@1 each epoch, keep best/last checkpoints.
+
+    Missing overlap matrices (DATA/<split>/overlap_<Place>.npz) and tuples (DATA/train/tuples.npz)
+    are computed and cached first. RUN receives config.yaml, last.safetensors, best.safetensors,
+    metrics.csv (one row per epoch: loss terms, lr, val_ar1) and steps.csv (one row per step).
+
+    Examples:\n
+      helios train --data data --model helios-s --epochs 80 --out runs/helios-s\n
+      helios train --data data --out runs/quick --max-minutes 5 --set train.batch_size=256\n
+      helios train --data data --out runs/ablation --set loss.kind=triplet_both\n
+      helios train --resume runs/helios-s --epochs 100\n
+      torchrun --no-python --nproc_per_node=2 helios train --data data --out runs/ddp
+    """
+    from helios_lpr.config import load_config
+
+    overrides = list(set_)
+    if model is not None:
+        overrides.append(f"model.name={model}")
+    if epochs is not None:
+        overrides.append(f"train.epochs={epochs}")
+    if max_minutes is not None:
+        overrides.append(f"train.max_minutes={max_minutes}")
+    try:
+        if resume is not None:
+            run_dir, cfg, data = _resumed(resume, out, data, config, overrides)
+        else:
+            if data is None or out is None:
+                fail("give --data and --out (or --resume RUN)")
+            if (out / "last.safetensors").exists():
+                fail(f"{out} already holds a run; use --resume {out} or another --out")
+            cfg, run_dir = load_config(config, overrides), out
+        _train(cfg, data, run_dir, resume is not None, progress)
+    except ValueError as exc:
+        fail(str(exc))
+
+
+def _resumed(
+    run: Path, out: Path | None, data: Path | None, config: Path | None, overrides: list[str]
+):
+    """(run folder, config, data root) of a resumed run: its config plus --epochs etc."""
+    from helios_lpr.config import apply_overrides
+    from helios_lpr.training.checkpoint import read_checkpoint
+
+    if config is not None or (out is not None and out != run):
+        raise ValueError("--resume continues RUN as configured; --config and --out do not apply")
+    _, cfg, state = read_checkpoint(run / "last.safetensors")
+    cfg = apply_overrides(cfg, overrides)
+    data = data or (Path(state["data"]) if state.get("data") else None)
+    if data is None:
+        raise ValueError(f"{run}: the checkpoint does not name its dataset; give --data")
+    return run, cfg, data
+
+
+def _train(cfg, data: Path, run_dir: Path, resume: bool, progress: bool) -> None:
+    from helios_lpr.training.loop import train
+
+    rows = train(cfg, data, run_dir, resume=resume, progress=progress)
+    if rows:
+        last = rows[-1]
+        val = f", val AR@1 {last['val_ar1']:.3f}" if "val_ar1" in last else ""
+        typer.echo(f"{run_dir}: epoch {last['epoch']}, loss {last['loss']:.4f}{val}")

@@ -26,44 +26,12 @@ import scipy.sparse as sp
 
 from helios_lpr.types import FolderName, Location, Sequence
 
-# (module, name) pairs a benchmark pickle may reference: NumPy scalars from pandas rows.
-_ALLOWED_GLOBALS = {
-    ("numpy.core.multiarray", "scalar"),
-    ("numpy._core.multiarray", "scalar"),
-    ("numpy", "dtype"),
-}
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-    def __init__(self, file, path: Path):
-        super().__init__(file)
-        self._path = path
-
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) in _ALLOWED_GLOBALS:
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(
-            f"{self._path}: refusing to load {module}.{name} (only builtins and NumPy scalars are "
-            "allowed in benchmark pickles)"
-        )
-
 
 def load_pickle(path: str | Path) -> Any:
-    """Read a pickle that may hold only builtins and NumPy scalars; anything else raises."""
-    try:  # the shared restricted unpickler of helios_lpr.io, when present
-        from helios_lpr.io import safe_load_pickle  # type: ignore[attr-defined]
-    except ImportError:
-        safe_load_pickle = None
-    if safe_load_pickle is not None:
-        return safe_load_pickle(path)
-    path = Path(path)
-    try:
-        with path.open("rb") as handle:
-            return _RestrictedUnpickler(handle, path).load()
-    except OSError as exc:
-        raise ValueError(f"cannot read {path}: {exc}") from exc
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError) as exc:
-        raise ValueError(f"{path}: not a valid benchmark pickle ({exc})") from exc
+    """A benchmark pickle through ``helios_lpr.io.safe_load_pickle`` (builtins + NumPy scalars)."""
+    from helios_lpr.io import safe_load_pickle
+
+    return safe_load_pickle(path)
 
 
 @dataclass

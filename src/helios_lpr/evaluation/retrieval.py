@@ -24,6 +24,7 @@ import numpy as np
 
 Metric = Literal["l2", "ip"]
 IndexKind = Literal["flat", "hnsw", "ivf"]
+_NO_INDEX = np.iinfo(np.int64).max  # sorts after every real index
 
 
 @runtime_checkable
@@ -80,40 +81,70 @@ def sort_neighbours(indices: np.ndarray, distances: np.ndarray) -> tuple[np.ndar
 def rerank_exact(
     db: np.ndarray, queries: np.ndarray, candidates: np.ndarray, metric: Metric, k: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Recompute the distances of (Q, C) candidates in float64; keep k by (distance, index).
+    """Recompute the distances of (Q, C) candidates directly; keep k by (distance, index).
 
-    BLAS-based distances depend on the kernel path (faiss switches at 20 queries); recomputing the
-    few candidates directly makes equal descriptors tie exactly, so the tie rule is
-    backend-independent.
+    BLAS-based distances depend on the kernel path (faiss switches at 20 queries); the direct
+    difference ``sum((x - q)^2)`` (pairwise summation, relative error ~1e-7) gives equal descriptors
+    bit-identical distances, so the tie rule does not depend on the backend.
     """
-    rows = max(1, int(_RERANK_BYTES // max(1, candidates.shape[1] * db.shape[1] * 8)))
-    out_i, out_d = [], []
-    for start in range(0, len(queries), rows):
-        cand_idx = candidates[start : start + rows]
-        valid = cand_idx >= 0
-        cand = db[np.where(valid, cand_idx, 0)].astype(np.float64)  # (q, C, D)
-        q = queries[start : start + rows].astype(np.float64)[:, None, :]  # (q, 1, D)
+    n, width = candidates.shape
+    dist = np.full((n, width), np.inf)
+    for row in range(n):  # one small gather per query: far cheaper than a (Q, C, D) temporary
+        valid = candidates[row] >= 0
+        cand = db[candidates[row, valid]]  # (c, D)
         if metric == "l2":
-            dist = ((cand - q) ** 2).sum(axis=2)  # (q, C)
+            dist[row, valid] = ((cand - queries[row]) ** 2).sum(axis=1)
         else:
-            dist = -(cand * q).sum(axis=2)  # (q, C)
-        dist = np.where(valid, dist, np.inf)
-        idx = np.where(valid, cand_idx, np.iinfo(np.int64).max).astype(np.int64)
-        idx, dist = sort_neighbours(idx, dist)
-        idx, dist = idx[:, :k], dist[:, :k]
-        out_i.append(np.where(np.isfinite(dist), idx, -1))
-        out_d.append(dist.astype(np.float32))
-    if not out_i:
-        return np.zeros((0, k), np.int64), np.zeros((0, k), np.float32)
-    return np.concatenate(out_i), np.concatenate(out_d)
+            dist[row, valid] = -(cand @ queries[row].astype(np.float64))
+    idx = np.where(candidates >= 0, candidates, _NO_INDEX).astype(np.int64)
+    idx, dist = sort_neighbours(idx, dist)
+    idx, dist = idx[:, :k], dist[:, :k]
+    return np.where(idx == _NO_INDEX, -1, idx), dist.astype(np.float32)
 
 
-_RERANK_BYTES = 32 * 2**20  # working-set cap of the float64 re-rank
+def finish_candidates(
+    db: np.ndarray,
+    queries: np.ndarray,
+    candidates: np.ndarray,
+    distances: np.ndarray,
+    metric: Metric,
+    k: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(Q, C) candidates with float32 distances -> top-k by (distance, index).
+
+    Rows whose candidate distances come closer than the float32 error bound (possible ties) get
+    the exact `rerank_exact`; the others keep the backend's distances, whose order cannot change
+    under the bound. For squared L2 computed as |q|^2 + |x|^2 - 2 q.x the error is below
+    ~eps32 * (|q|^2 + |x|^2) <= eps32 * (3 |q|^2 + 2 d) in typical BLAS sums; the tolerance is
+    ~30 times that, so equal descriptors always tie exactly.
+    """
+    missing = candidates < 0
+    idx, dist = sort_neighbours(
+        np.where(missing, _NO_INDEX, candidates), np.where(missing, np.inf, distances)
+    )
+    dist = dist.astype(np.float64)
+    if metric == "l2":
+        q_sq = (queries.astype(np.float64) ** 2).sum(axis=1)  # (Q,)
+        d_max = np.where(np.isfinite(dist), dist, 0.0).max(axis=1, initial=0.0)
+        tol = 2e-6 * (3.0 * q_sq + 2.0 * d_max)
+        with np.errstate(invalid="ignore"):  # inf - inf at missing candidates
+            near = (np.diff(dist, axis=1) <= tol[:, None]).any(axis=1)
+    else:  # no cheap bound without the database norms: always exact
+        near = np.ones(len(idx), dtype=bool)
+    if near.any():
+        width = idx.shape[1]
+        exact_i, exact_d = rerank_exact(
+            db, queries[near], np.where(idx[near] == _NO_INDEX, -1, idx[near]), metric, width
+        )
+        idx[near] = np.where(exact_i < 0, _NO_INDEX, exact_i)
+        dist[near] = np.where(exact_i < 0, np.inf, exact_d)
+    idx = np.where(idx == _NO_INDEX, -1, idx)
+    return idx[:, :k], dist[:, :k].astype(np.float32)
 
 
 @dataclass
 class BruteForceRetriever:
-    """Exact top-k in numpy (BLAS distances, then the exact re-rank): the reference for faiss."""
+    """Exact top-k in numpy (BLAS distances, exact re-rank of near ties): the faiss reference."""
 
     metric: Metric = "l2"
     chunk_rows: int = 256
@@ -128,13 +159,17 @@ class BruteForceRetriever:
         for start in range(0, len(queries), self.chunk_rows):
             q = queries[start : start + self.chunk_rows]
             if self.metric == "l2":
-                dist = db_sq[None, :] - 2.0 * (q @ db.T)  # (Q, M); |q|^2 is constant per row
+                q_sq = (q.astype(np.float64) ** 2).sum(axis=1)  # (Q,)
+                dist = q_sq[:, None] + db_sq[None, :] - 2.0 * (q @ db.T)  # (Q, M)
             else:
                 dist = -(q @ db.T)  # (Q, M)
             cand = np.argpartition(dist, k_ask - 1, axis=1)[:, :k_ask]  # (Q, k_ask), unordered
-            idx, d = rerank_exact(db, q, cand, self.metric, k)
+            cand_d = np.take_along_axis(dist, cand, axis=1).astype(np.float32)
+            idx, d = finish_candidates(db, q, cand, cand_d, self.metric, k)
             out_i.append(idx)
             out_d.append(d)
+        if not out_i:
+            return np.zeros((0, k), np.int64), np.zeros((0, k), np.float32)
         return np.concatenate(out_i), np.concatenate(out_d)
 
 
@@ -203,17 +238,19 @@ class FaissRetriever:
                 f"retrieval: query dimension {queries.shape[1]} != index dimension {index.d}"
             )
         k = min(k, index.ntotal)
+        if len(queries) == 0:  # faiss raises SIGFPE on an empty query batch
+            return np.zeros((0, k), np.int64), np.zeros((0, k), np.float32)
         k_ask = min(index.ntotal, k + self.tie_margin)
         distances, indices = index.search(queries, k_ask)  # (Q, k_ask) each
-        if db is not None:
-            return rerank_exact(db, queries, indices, self.metric, k)
         if self.metric == "ip":
             distances = -distances
-        distances = np.where(indices < 0, np.inf, distances)  # approximate: fewer than k found
+        if db is not None:
+            return finish_candidates(db, queries, indices, distances, self.metric, k)
+        missing = indices < 0  # approximate indexes: fewer than k found
         indices, distances = sort_neighbours(
-            np.where(indices < 0, np.iinfo(np.int64).max, indices), distances
+            np.where(missing, _NO_INDEX, indices), np.where(missing, np.inf, distances)
         )
-        indices = np.where(np.isfinite(distances), indices, -1)
+        indices = np.where(indices == _NO_INDEX, -1, indices)
         return indices[:, :k], distances[:, :k].astype(np.float32)
 
     def search(self, db: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -20,6 +20,7 @@ from helios_lpr.io.preprocess import (
     normalize_intensity,
     to_benchmark,
 )
+from helios_lpr.io.raw import RawSequence, load_raw_sequence
 from helios_lpr.io.records import (
     AEVA_LAST_25_BYTE_STAMP_NS,
     FORMATS,
@@ -35,6 +36,7 @@ __all__ = [
     "AEVA_LAST_25_BYTE_STAMP_NS",
     "FORMATS",
     "RECORD_DTYPES",
+    "RawSequence",
     "ScanFormatError",
     "UnsafePickleError",
     "count_non_finite",
@@ -49,6 +51,7 @@ __all__ = [
     "load_mulran_poses",
     "load_ouster_pcap",
     "load_pickle",
+    "load_raw_sequence",
     "load_records",
     "load_scan",
     "load_sequence",

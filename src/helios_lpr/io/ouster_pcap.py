@@ -1,5 +1,4 @@
-"""Ouster pcap + metadata JSON -> one frame of points, with NumPy alone (SENSORS.md sections 2 and
-7).
+"""Ouster pcap + metadata JSON -> one frame of points, NumPy only (SENSORS.md sections 2 and 7).
 
 Supports classic little-endian pcap files (magic ``d4 c3 b2 a1``, Ethernet link type) holding
 unfragmented IPv4/UDP lidar packets of the ``RNG19_RFL8_SIG16_NIR16`` profile (Ouster firmware 2.x).

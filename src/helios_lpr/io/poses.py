@@ -24,8 +24,7 @@ def load_helipr_gt(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def load_mulran_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """MulRan ``global_pose.csv`` (``t_ns`` then a row-major 3x4 base-frame pose) -> (stamps,
-    poses).
+    """MulRan ``global_pose.csv`` (``t_ns``, row-major 3x4 base pose) -> (stamps, poses).
 
     MulRan has more poses than scans; pair them with `nearest_poses`.
     """

@@ -4,7 +4,6 @@ Follows the HeLiPR toolbox steps 2, 3, 5 and 6 of PROTOCOL.md 1.2 (undistortion 
 happen before, on raw records and poses):
 
 - Livox only: `crop_livox_fov` (|azimuth| <= 35.2 deg, elevation in [-25, 38.6] deg);
-
 - crop: keep points with 3-D range <= ``max_range_m``;
 - target-size voxel filter: start at v = 1.001 m; while fewer than ``n_points`` voxels, v -= 0.002 m
   (below 0.01 m the cloud is left unfiltered); then while more than ``n_points``, v += 0.002 m. A
@@ -28,6 +27,7 @@ from helios_lpr.geometry import VoxelCounter, voxel_centroids
 START_VOXEL_M = 1.001
 VOXEL_STEP_M = 0.002
 MIN_FILTER_VOXEL_M = 0.01  # below this the toolbox leaves the cloud unfiltered
+BISECT_LOOKBACK = 24  # steps re-checked linearly below the bisected crossing
 RAW_INTENSITY_FULL_SCALE = 256.0
 
 
@@ -73,29 +73,61 @@ def normalize_intensity(
     return out
 
 
-def voxel_size_for(xyz: np.ndarray, n_points: int = 8192) -> float | None:
+def voxel_size_for(xyz: np.ndarray, n_points: int = 8192, search: str = "linear") -> float | None:
     """The toolbox's voxel-size search: the voxel edge in metres, or None when it ends unfiltered.
 
     Voxel sizes are ``1.001 + 0.002 k`` for integer k (computed from k, not by repeated addition, so
     no rounding drift). Fewer input points than ``n_points`` means the downward search runs out:
-    None.
+    None. ``search="linear"`` walks k one step at a time exactly as the toolbox does (hundreds of
+    voxelisations for a dense 100 m cloud). ``search="bisect"`` gallops and bisects to a crossing,
+    then re-checks the ``BISECT_LOOKBACK`` sizes below it one by one (~45 voxelisations): the same
+    answer unless the count is non-monotonic over a wider span than that (not seen in tests, but
+    not provable).
     """
+    if search not in ("linear", "bisect"):
+        raise ValueError(f"search must be 'linear' or 'bisect', got {search!r}")
     if len(xyz) < n_points:
         return None
     counter = VoxelCounter(xyz)
+    counts: dict[int, int] = {}
+
+    def count(k: int) -> int:
+        if k not in counts:  # below 0.01 m the toolbox does not filter: every point stays
+            counts[k] = len(xyz) if _voxel_m(k) < MIN_FILTER_VOXEL_M else counter.count(_voxel_m(k))
+        return counts[k]
+
     k = 0
-    count = counter.count(_voxel_m(k))
-    while count < n_points:  # downward: finer voxels until there are enough
-        k -= 1
-        if _voxel_m(k) < MIN_FILTER_VOXEL_M:
-            count = len(xyz)  # unfiltered; len(xyz) >= n_points ends the loop
-            break
-        count = counter.count(_voxel_m(k))
-    while count > n_points:  # upward: coarser voxels until there are few enough
-        k += 1
-        count = counter.count(_voxel_m(k))
+    if count(k) < n_points:  # downward: finer voxels until there are enough
+        k = _first_crossing(k, -1, lambda j: count(j) >= n_points, search)
+    if count(k) > n_points:  # upward: coarser voxels until there are few enough
+        k = _first_crossing(k, +1, lambda j: count(j) <= n_points, search)
     voxel_m = _voxel_m(k)
     return None if voxel_m < MIN_FILTER_VOXEL_M else voxel_m
+
+
+def _first_crossing(k: int, step: int, done, search: str) -> int:
+    """First j = k + step, k + 2 step, ... with done(j); done(k) is False."""
+    if search == "linear":
+        j = k + step
+        while not done(j):
+            j += step
+        return j
+    # gallop: k + step, k + 2 step, k + 4 step, ... until done, then bisect the last bracket
+    last_false, stride = k, 1
+    while not done(k + step * stride):
+        last_false = k + step * stride
+        stride *= 2
+    first_true = k + step * stride
+    while abs(first_true - last_false) > 1:
+        middle = (first_true + last_false) // 2
+        if done(middle):
+            first_true = middle
+        else:
+            last_false = middle
+    # counts wobble near the crossing: look back a few steps for an earlier one (never before k)
+    window = [first_true - step * i for i in range(BISECT_LOOKBACK, 0, -1)]
+    earlier = [j for j in window if (j - k) * step > 0 and done(j)]
+    return earlier[0] if earlier else first_true
 
 
 def _voxel_m(k: int) -> float:
@@ -103,7 +135,7 @@ def _voxel_m(k: int) -> float:
 
 
 def downsample_to_size(
-    points: np.ndarray, rng: np.random.Generator, n_points: int = 8192
+    points: np.ndarray, rng: np.random.Generator, n_points: int = 8192, search: str = "linear"
 ) -> np.ndarray:
     """(N, 4) points -> (n_points, 4) float64: toolbox voxel search, then padding with original
     points.
@@ -116,7 +148,7 @@ def downsample_to_size(
         raise ValueError(f"expected (N, 4) points, got shape {points.shape}")
     if len(points) == 0:
         raise ValueError("cannot downsample an empty cloud to a fixed size")
-    voxel_m = voxel_size_for(points[:, :3], n_points)
+    voxel_m = voxel_size_for(points[:, :3], n_points, search)
     sampled = points if voxel_m is None else voxel_centroids(points, voxel_m)
     if len(sampled) < n_points:  # short: append original points chosen with replacement
         extra = rng.integers(0, len(points), size=n_points - len(sampled))
@@ -132,14 +164,16 @@ def to_benchmark(
     scale_m: float = 100.0,
     intensity_full_scale: float = RAW_INTENSITY_FULL_SCALE,
     source: str | None = None,
+    search: str = "linear",
 ) -> np.ndarray:
-    """(N, 3|4) sensor-frame points in metres -> (n_points, 4) float32 benchmark scan (xyz /
-    scale_m).
+    """(N, 3|4) sensor-frame points in metres -> (n_points, 4) float32 benchmark scan.
 
     Steps: crop at ``max_range_m``, toolbox target-size downsampling (padding short clouds with
     original points drawn from ``rng``), intensity normalisation, xyz / ``scale_m``. Without an
     intensity column every intensity is 0. ``intensity_full_scale``: 256 for raw 8-bit intensities
-    (the toolbox), 1.0 for intensities in [0, 1] such as ``load_scan`` output.
+    (the toolbox), 1.0 for intensities in [0, 1] such as ``load_scan`` output. ``search``:
+    "linear" (the toolbox's step-by-step voxel-size search, the default) or "bisect" (1.5-8x faster
+    on the real sample scans, same result there; see `voxel_size_for` and docs/BENCHMARKS.md).
 
     Raises ValueError (naming ``source`` when given) for non-finite values or when no point lies
     within ``max_range_m``. A cloud with fewer than ``n_points`` points after the crop is padded, as
@@ -154,13 +188,13 @@ def to_benchmark(
     points = points.astype(np.float64)
     if points.shape[1] == 3:
         points = np.concatenate([points, np.zeros((len(points), 1))], axis=1)  # (N, 4)
-    bad = ~np.isfinite(points).all(axis=1)
-    if bad.any():
-        raise ValueError(f"{where}{int(bad.sum())} of {len(points)} points have NaN/inf values")
+    if not np.isfinite(points).all():
+        bad = int(np.count_nonzero(~np.isfinite(points).all(axis=1)))
+        raise ValueError(f"{where}{bad} of {len(points)} points have NaN/inf values")
     cropped = crop_range(points, max_range_m)
     if len(cropped) == 0:
         raise ValueError(f"{where}no point within {max_range_m} m (of {len(points)} points)")
-    sampled = downsample_to_size(cropped, rng, n_points)
+    sampled = downsample_to_size(cropped, rng, n_points, search)
     sampled[:, 3] = normalize_intensity(sampled[:, 3], intensity_full_scale)
     sampled[:, :3] /= scale_m
     return sampled.astype(np.float32)

@@ -1,5 +1,4 @@
-"""Packed little-endian record layouts of every scan format, read and written with NumPy structured
-dtypes.
+"""Packed little-endian record layouts of every scan format, as NumPy structured dtypes.
 
 Layouts (PROTOCOL.md 2.1 and 3):
 
@@ -134,8 +133,7 @@ def resolve_format(path: str | Path, fmt: str, size_bytes: int | None = None) ->
 
 
 def load_records(path: str | Path, fmt: str) -> np.ndarray:
-    """All records of a scan file as a structured array of ``RECORD_DTYPES[layout]`` (all fields,
-    raw).
+    """All records of a scan file, raw, as a structured array of ``RECORD_DTYPES[layout]``.
 
     Raises ScanFormatError naming the file when it is missing, unreadable or not a whole number of
     records (the message gives the record size, the byte count and the remainder).
@@ -192,7 +190,7 @@ def _file_size(path: str | Path) -> int:
     path = Path(path)
     try:
         if not path.is_file():
-            raise ScanFormatError(f"{path}: no such file")
+            raise ScanFormatError(f"{path}: no such file (or not a regular file)")
         return os.path.getsize(path)
     except OSError as error:
         raise ScanFormatError(f"{path}: cannot read ({error})") from None

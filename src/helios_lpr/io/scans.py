@@ -1,5 +1,4 @@
-"""``load_scan(path, fmt) -> (N, 4) float32``: x, y, z in metres (sensor frame), intensity in [0,
-1].
+"""``load_scan(path, fmt) -> (N, 4) float32``: x, y, z in metres (sensor frame), intensity 0-1.
 
 What each format returns (records are decoded with NumPy structured dtypes, see `records`):
 
@@ -84,6 +83,8 @@ def _decode(records: np.ndarray, layout: str) -> np.ndarray:
         for column, field in enumerate(("x", "y", "z")):
             points[:, column] = records[field].astype(np.float32) * NCLT_SCALE_M + NCLT_OFFSET_M
         points[:, 1:3] *= -1.0  # z-down sensor frame -> x forward, y left, z up
+    elif records.dtype.itemsize % 4:  # packed odd-sized records: fields are unaligned
+        points[:, :3] = _leading_xyz(records)
     else:
         for column, field in enumerate(("x", "y", "z")):
             points[:, column] = records[field]
@@ -92,8 +93,7 @@ def _decode(records: np.ndarray, layout: str) -> np.ndarray:
     intensity = records[_INTENSITY_FIELD[layout]].astype(np.float32)
     if layout not in _UNIT_INTENSITY:
         intensity /= RAW_FULL_SCALE
-    # clip keeps NaN as NaN (dropped by the caller); +-inf become 0 or 1, but inf is dropped first
-    # below
+    # inf -> NaN before the clip (which would turn it into 0 or 1), so the caller drops the point
     intensity[~np.isfinite(intensity)] = np.nan
     points[:, 3] = np.clip(intensity, 0.0, 1.0)
     if layout == "mulran":
@@ -102,6 +102,18 @@ def _decode(records: np.ndarray, layout: str) -> np.ndarray:
         if not returns.all():
             points = np.compress(returns, points, axis=0)
     return points
+
+
+def _leading_xyz(records: np.ndarray) -> np.ndarray:
+    """x, y, z float32 at byte offsets 0, 4, 8 of every record -> (N, 3) float32.
+
+    Copying the first 12 bytes of each packed record and reinterpreting them is several times faster
+    than three strided, unaligned field copies (26-byte Ouster records).
+    """
+    fields = records.dtype.fields
+    assert all(fields[name][1] == 4 * i for i, name in enumerate("xyz"))  # layout invariant
+    raw = records.view(np.uint8).reshape(len(records), records.dtype.itemsize)  # (N, record bytes)
+    return np.ascontiguousarray(raw[:, :12]).view("<f4")  # (N, 3)
 
 
 def count_non_finite(path: str | Path, fmt: str) -> int:

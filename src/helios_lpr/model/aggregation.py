@@ -46,35 +46,37 @@ class GeM(nn.Module):
 
 
 def log_sinkhorn(scores: Tensor, counts: Tensor, clusters: int, iterations: int) -> Tensor:
-    """Masked batched log-domain Sinkhorn with a dustbin row.
+    """Masked batched log-domain Sinkhorn with a dustbin row, in fp32 (autocast off).
 
-    scores: (B, m + 1, N_max) fp32, dustbin last, finite everywhere (padded columns hold any finite
-    value); counts: (B,) real columns n_b per scan (>= 1), occupying columns [0, n_b). Marginals per
-    scan (NETWORK.md 4): log a_k = -log(m + n) for the m clusters, log a_dust = log(max(n - m, 1)) -
-    log(m + n) (n <= m is clamped to one dustbin unit, documented choice; the authors' log(n - m) is
-    undefined there), log b_i = -log(m + n) on real columns, -inf on padding. Returns log P (B, m +
-    1, N_max) scaled by (m + n): every real column sums to exactly 1 over the m + 1 rows (v is
-    updated last); padded columns are -inf (zero mass).
+    scores: (B, m + 1, N_max), dustbin row last, finite everywhere (padding: any finite value).
+    counts: (B,) real columns n per scan (>= 1), occupying columns [0, n).
+    Marginals per scan (NETWORK.md 4), with n the scan's own count:
+      log a_k = -log(m + n) for the m clusters,
+      log a_dust = log(max(n - m, 1)) - log(m + n): for n <= m the authors' log(n - m) is undefined;
+        we clamp the dustbin to one unit of mass (documented choice, tested on tiny scans),
+      log b_i = -log(m + n) on real columns, -inf on padding (v also starts at -inf there).
+    Returns log P (B, m + 1, N_max) scaled by (m + n): each real column sums to exactly 1 over the
+    m + 1 rows (v is updated last); padded columns are -inf (zero mass).
     """
-    b, rows, n_max = scores.shape
-    if rows != clusters + 1:
-        raise ValueError(
-            f"log_sinkhorn: expected {clusters + 1} rows (clusters + dustbin), got {rows}"
-        )
-    n = counts.to(scores.dtype)
-    norm = -torch.log(n + clusters)  # (B,)
-    real = torch.arange(n_max, device=scores.device)[None, :] < counts[:, None]  # (B, N_max)
-    log_b = torch.where(real, norm[:, None], -math.inf)  # (B, N_max)
-    dust = torch.log(torch.clamp(n - clusters, min=1.0)) + norm  # (B,)
-    log_a = torch.cat([norm[:, None].expand(b, clusters), dust[:, None]], dim=1)  # (B, m + 1)
-    u = torch.zeros_like(log_a)
-    v = torch.where(real, 0.0, -math.inf).to(
-        scores.dtype
-    )  # -inf start keeps padding out of u's update
-    for _ in range(iterations):
-        u = log_a - torch.logsumexp(scores + v[:, None, :], dim=2)
-        v = log_b - torch.logsumexp(scores + u[:, :, None], dim=1)
-    return scores + u[:, :, None] + v[:, None, :] - norm[:, None, None]
+    with _fp32_island(scores.device):
+        scores = scores.float()
+        b, rows, n_max = scores.shape
+        if rows != clusters + 1:
+            raise ValueError(
+                f"log_sinkhorn: expected {clusters + 1} rows (clusters + dustbin), got {rows}"
+            )
+        n = counts.to(scores.dtype)
+        norm = -torch.log(n + clusters)  # (B,)
+        real = torch.arange(n_max, device=scores.device)[None, :] < counts[:, None]  # (B, N_max)
+        log_b = torch.where(real, norm[:, None], -math.inf)  # (B, N_max)
+        dust = torch.log(torch.clamp(n - clusters, min=1.0)) + norm  # (B,)
+        log_a = torch.cat([norm[:, None].expand(b, clusters), dust[:, None]], dim=1)  # (B, m + 1)
+        u = torch.zeros_like(log_a)
+        v = torch.where(real, 0.0, -math.inf).to(scores.dtype)  # keeps padding out of u's update
+        for _ in range(iterations):
+            u = log_a - torch.logsumexp(scores + v[:, None, :], dim=2)
+            v = log_b - torch.logsumexp(scores + u[:, :, None], dim=1)
+        return scores + u[:, :, None] + v[:, None, :] - norm[:, None, None]
 
 
 class SALAD(nn.Module):

@@ -34,14 +34,13 @@ from helios_lpr.model.windows import (
 
 AttentionMode = Literal["local_expand", "local", "full_radius"]
 # Up to this window capacity the RPE gathers each pair's table rows ((W, S, S, h, d) tensors); above
-# it, q and k are projected onto all 3 L table rows and the value encoding bins p (no S^2 d memory).
-DIRECT_RPE_MAX_WINDOW = 8
+# it, q and k are projected onto the plan's U used table rows and the value encoding bins p.
+DIRECT_RPE_MAX_WINDOW = 2
 MODES = ("local_expand", "local", "full_radius")
 
 
 class RelativePositionTables(nn.Module):
-    """Contextual RPE tables Tq, Tk (and Tv) of shape (L, 3, heads, head_dim), trunc-normal std
-    0.02."""
+    """Contextual RPE tables Tq, Tk (and Tv), each (L, 3, heads, head_dim), trunc-normal 0.02."""
 
     def __init__(self, rows: int, heads: int, head_dim: int, value: bool) -> None:
         super().__init__()
@@ -147,13 +146,11 @@ class LocalSphericalAttention(nn.Module):
 
     def plans(self, x: SparseTensor) -> tuple[WindowPlan | None, WindowPlan]:
         """(cubic, spherical) window plans of x's voxels, cached in x.cache."""
-        rpe = self.relative_position
+        rpe, bucketing = self.relative_position, self.bucketing
         cubic = None
         if self.cubic_heads:
-            cubic = cached_plan(
-                x.cache, x.coords, self.cubic_windows(x.stride), self.bucketing, rpe
-            )
-        spherical = cached_plan(x.cache, x.coords, self.spherical_windows, self.bucketing, rpe)
+            cubic = cached_plan(x.cache, x.coords, self.cubic_windows(x.stride), bucketing, rpe)
+        spherical = cached_plan(x.cache, x.coords, self.spherical_windows, bucketing, rpe)
         return cubic, spherical
 
     def forward(self, x: SparseTensor) -> Tensor:
@@ -164,7 +161,7 @@ class LocalSphericalAttention(nn.Module):
             raise ValueError(f"LocalSphericalAttention: coords {tuple(x.coords.shape)} != ({n}, 4)")
         qkv = self.qkv(x.feats)  # (N, 3C) under the ambient autocast
         if n == 0:
-            return self.proj(qkv[:, :c].float())
+            return qkv.new_zeros((0, c), dtype=torch.float32)
         cubic_plan, spherical_plan = self.plans(x)
         h = self.cubic_heads
         # fp32 island: scores, softmax, RPE gathers and the output projection.
@@ -192,14 +189,18 @@ def window_attention(
 ) -> Tensor:
     """(N, 3, H, d) fp32 q, k, v of all heads -> (N, h, d) outputs of ``heads`` in their windows."""
     flat = None
-    if tables is not None:
+    if tables is not None:  # only the rows this plan uses: (U, h, d) each
+        used = plan.rpe_rows
         flat = (
-            tables.flat(tables.query),
-            tables.flat(tables.key),
-            None if tables.value is None else tables.flat(tables.value),
+            tables.flat(tables.query)[used],
+            tables.flat(tables.key)[used],
+            None if tables.value is None else tables.flat(tables.value)[used],
         )
-    gathered = qkv[plan.tokens][:, :, heads]  # (sum W S, 3, h, d): one gather into window order
-    h, d = gathered.shape[2], gathered.shape[3]
+    n, _, _, d = qkv.shape
+    # one row gather into window order; index_select on a 2-D view is the fast kernel
+    gathered = qkv.reshape(n, -1).index_select(0, plan.tokens).reshape(-1, 3, qkv.shape[2], d)
+    gathered = gathered[:, :, heads]  # (sum W S, 3, h, d)
+    h = gathered.shape[2]
     parts = []
     for bucket, (start, stop) in zip(plan.buckets, plan.spans, strict=True):
         w, s = bucket.tokens.shape
@@ -212,7 +213,7 @@ def window_attention(
         else:
             out = _bucket_attention(q, k, v, bucket, flat)  # (W, h, S, d)
         parts.append(out.transpose(1, 2).reshape(w * s, h, d))  # (W S, h, d), window then slot
-    return torch.cat(parts)[plan.gather_back]  # back to token order
+    return torch.cat(parts).reshape(-1, h * d).index_select(0, plan.gather_back).reshape(-1, h, d)
 
 
 def _singleton_windows(
@@ -253,6 +254,15 @@ def _bucket_attention(
     return _large_windows_rpe(qb, kb, vb, key_mask, bucket.rpe, flat)
 
 
+def _softmax(scores: Tensor) -> Tensor:
+    """Softmax over the last (key) axis; for tiny windows three whole-tensor ops beat the fused
+    kernel's per-row overhead on CPU (measured 2-3x at S <= 4). Padded keys hold -inf."""
+    if scores.shape[-1] > 4:
+        return torch.softmax(scores, dim=-1)
+    e = (scores - scores.amax(dim=-1, keepdim=True)).exp()
+    return e / e.sum(dim=-1, keepdim=True)
+
+
 def _small_windows_rpe(
     qb: Tensor, kb: Tensor, vb: Tensor, key_mask: Tensor, rpe: Tensor, flat: tuple[Tensor, ...]
 ) -> Tensor:
@@ -268,7 +278,7 @@ def _small_windows_rpe(
         out = F.scaled_dot_product_attention(qb, kb, vb, attn_mask=mask, scale=1.0)
         return out
     scores = (qb @ kb.transpose(-1, -2) + bias).masked_fill(~key_mask, -math.inf)  # (W, h, S, S)
-    p = torch.softmax(scores, dim=-1)
+    p = _softmax(scores)
     out = p @ vb + (p.unsqueeze(-1) * pair_rows(flat[2])).sum(3)  # sum_j p_ij (v_j + Tv[r(i, j)])
     return out  # (W, h, S, d)
 
@@ -276,11 +286,11 @@ def _small_windows_rpe(
 def _large_windows_rpe(
     qb: Tensor, kb: Tensor, vb: Tensor, key_mask: Tensor, rpe: Tensor, flat: tuple[Tensor, ...]
 ) -> Tensor:
-    """RPE by projecting q and k onto all 3L table rows once, then gathering (W, h, S, S) biases."""
+    """RPE by projecting q and k onto the U used table rows once, then gathering the biases."""
     w, h, s, _ = qb.shape
     rows = rpe.reshape(w, 1, s, s * 3).expand(w, h, s, s * 3)  # (W, h, i, j*3)
     rows_t = rpe.transpose(1, 2).reshape(w, 1, s, s * 3).expand(w, h, s, s * 3)  # (W, h, j, i*3)
-    q_table = torch.einsum("whsd,lhd->whsl", qb, flat[0])  # (W, h, S, 3L)
+    q_table = torch.einsum("whsd,lhd->whsl", qb, flat[0])  # (W, h, S, U)
     k_table = torch.einsum("whsd,lhd->whsl", kb, flat[1])
     bias = q_table.gather(-1, rows).reshape(w, h, s, s, 3).sum(-1)  # (W, h, i, j)
     bias_k = k_table.gather(-1, rows_t).reshape(w, h, s, s, 3).sum(-1)  # (W, h, j, i)
@@ -291,12 +301,12 @@ def _large_windows_rpe(
         return out
 
     scores = (qb @ kb.transpose(-1, -2) + bias).masked_fill(~key_mask, -math.inf)  # (W, h, S, S)
-    p = torch.softmax(scores, dim=-1)
+    p = _softmax(scores)
     out = p @ vb  # (W, h, S, d)
     # value RPE: sum_j p_ij Tv[r(i, j)] = sum_l (sum_{j: r(i, j) = l} p_ij) Tv[l]: bin p, then one
     # product; no (W, h, S, S, d) tensor.
     binned = torch.zeros(w, h, s, flat[2].shape[0], dtype=p.dtype, device=p.device)
     src = p.unsqueeze(-1).expand(w, h, s, s, 3).reshape(w, h, s, s * 3)
-    binned = binned.scatter_add(-1, rows, src)  # (W, h, S, 3L)
+    binned = binned.scatter_add(-1, rows, src)  # (W, h, S, U)
     out = out + torch.einsum("whsl,lhd->whsd", binned, flat[2])
     return out  # (W, h, S, d)

@@ -1,17 +1,23 @@
 """MinkLoc3Dv2's feature pyramid (MinkFPN) with HeLiOS's attention blocks (NETWORK.md 2, 12).
 
-Bottom-up: stem conv k5 -> 64 at stride 1, then per level a k2 s2 conv + BN + ReLU and one residual block;
-planes (64, 128, 64, 32) at strides 2, 4, 8, 16. Top-down: 1x1 conv of the last level to 256, then per
-top-down level a k2 s2 transposed conv onto the existing finer voxels plus a 1x1 lateral conv of that
+Bottom-up: stem conv k5 -> 64 at stride 1, then per level a k2 s2 conv + BN + ReLU and one residual
+block;
+planes (64, 128, 64, 32) at strides 2, 4, 8, 16. Top-down: 1x1 conv of the last level to 256, then
+per
+top-down level a k2 s2 transposed conv onto the existing finer voxels plus a 1x1 lateral conv of
+that
 level's block output. Output: 256 channels at stride 4.
 
 Block kinds:
-- ``"sphereformer"`` (HeLiOS): conv3-BN-ReLU-conv3-BN, then the local spherical attention whose output
+- ``"sphereformer"`` (HeLiOS): conv3-BN-ReLU-conv3-BN, then the local spherical attention whose
+output
   *replaces* the features, + shortcut, ReLU; the laterals go through attention as well (6 places).
-- ``"eca"`` (MinkLoc3Dv2): the same block with ECA channel attention in place of the window attention, and
+- ``"eca"`` (MinkLoc3Dv2): the same block with ECA channel attention in place of the window
+attention, and
   plain laterals.
 
-``attention`` selects the window attention (the paper's ablation): ``"none"`` (blocks without attention),
+``attention`` selects the window attention (the paper's ablation): ``"none"`` (blocks without
+attention),
 ``"full-radius"``, ``"local"`` (no expansion across strides) or ``"local+expansion"`` (HeLiOS).
 """
 
@@ -34,17 +40,20 @@ from helios_lpr.model.sparse import (
 
 BLOCKS = ("sphereformer", "eca")
 ATTENTION_MODES = ("none", "full-radius", "local", "local+expansion")
-# Our ablation names -> LocalSphericalAttention's ``mode``; its own spellings are accepted as aliases.
+# Our ablation names -> LocalSphericalAttention's ``mode``; its own spellings are accepted as
+# aliases.
 _MODULE_MODES = {"full-radius": "full_radius", "local": "local", "local+expansion": "local_expand"}
 _ALIASES = {"full_radius": "full-radius", "local_expand": "local+expansion"}
 
 
 def canonical_attention_mode(mode: str) -> str:
-    """One of ATTENTION_MODES (accepts the attention module's spellings "full_radius", "local_expand")."""
+    """One of ATTENTION_MODES (accepts the attention module's spellings "full_radius",
+    "local_expand")."""
     mode = _ALIASES.get(mode, mode)
     if mode not in ATTENTION_MODES:
         raise ValueError(f"unknown attention mode {mode!r}; choose one of {ATTENTION_MODES}")
     return mode
+
 
 # (channels, level) -> module mapping a SparseTensor to (N, C) features. Level = log2(stride) - 1.
 AttentionFactory = Callable[[int, int], nn.Module]
@@ -92,7 +101,9 @@ class ResidualBlock(nn.Module):
         self.mixer = mixer
         self.shortcut: nn.Module | None = None
         if in_channels != planes:  # 1x1 conv + BN, as ME's BasicBlock downsample
-            self.shortcut = nn.Sequential(SparseConv(in_channels, planes, 1), SparseBatchNorm(planes))
+            self.shortcut = nn.Sequential(
+                SparseConv(in_channels, planes, 1), SparseBatchNorm(planes)
+            )
         self.relu = SparseReLU()
 
     def forward(self, x: SparseTensor) -> SparseTensor:
@@ -105,7 +116,8 @@ class ResidualBlock(nn.Module):
 
 
 class MinkFPN(nn.Module):
-    """Sparse feature pyramid: stride-1 voxels with ``in_channels`` -> ``out_channels`` at stride 4."""
+    """Sparse feature pyramid: stride-1 voxels with ``in_channels`` -> ``out_channels`` at stride
+    4."""
 
     def __init__(
         self,
@@ -130,7 +142,9 @@ class MinkFPN(nn.Module):
             )
         attention = canonical_attention_mode(attention)
         if block == "eca" and attention != "none":
-            raise ValueError("block 'eca' (MinkLoc3Dv2) has no window attention: use attention='none'")
+            raise ValueError(
+                "block 'eca' (MinkLoc3Dv2) has no window attention: use attention='none'"
+            )
         if attention_factory is None and block == "sphereformer":
             attention_factory = window_attention_factory(attention, **(attention_kwargs or {}))
         self.block, self.attention_mode = block, attention
@@ -144,10 +158,14 @@ class MinkFPN(nn.Module):
         self.down = nn.ModuleList()
         self.blocks = nn.ModuleList()
         for level, (plane, count) in enumerate(zip(planes, layers, strict=True)):
-            self.down.append(nn.Sequential(SparseConv(width, width, 2, 2), SparseBatchNorm(width), SparseReLU()))
+            self.down.append(
+                nn.Sequential(SparseConv(width, width, 2, 2), SparseBatchNorm(width), SparseReLU())
+            )
             stage = []
             for _ in range(count):
-                stage.append(ResidualBlock(width, plane, self._mixer(block, plane, level, attention_factory)))
+                stage.append(
+                    ResidualBlock(width, plane, self._mixer(block, plane, level, attention_factory))
+                )
                 width = plane
             self.blocks.append(nn.Sequential(*stage))
 

@@ -1,4 +1,5 @@
-"""Descriptors for clouds in metres: benchmark preprocessing, then the model in eval mode without grad."""
+"""Descriptors for clouds in metres: benchmark preprocessing, then the model in eval mode without
+grad."""
 
 from __future__ import annotations
 
@@ -19,13 +20,17 @@ def to_model_input(
 ) -> np.ndarray:
     """(N, 3|4) metres -> (M, 3) float32 benchmark units.
 
-    With ``preprocess`` the benchmark steps run (crop 100 m, 8192 points, / 100), except for scans that
-    already are 8192 points within 100 m (benchmark files): downsampling them again would change them.
+    With ``preprocess`` the benchmark steps run (crop 100 m, 8192 points, / 100), except for scans
+    that
+    already are 8192 points within 100 m (benchmark files): downsampling them again would change
+    them.
     """
     points = np.asarray(scan_m)
     if points.ndim != 2 or points.shape[1] not in (3, 4):
         where = f"{source}: " if source else ""
-        raise ValueError(f"{where}expected (N, 3) or (N, 4) points in metres, got shape {points.shape}")
+        raise ValueError(
+            f"{where}expected (N, 3) or (N, 4) points in metres, got shape {points.shape}"
+        )
     xyz = points[:, :3].astype(np.float64)
     if not preprocess:
         return (xyz / BENCHMARK_SCALE_M).astype(np.float32)
@@ -35,8 +40,13 @@ def to_model_input(
     from helios_lpr.io.preprocess import to_benchmark
 
     bench = to_benchmark(
-        points, rng, max_range_m=BENCHMARK_RANGE_M, n_points=BENCHMARK_POINTS,
-        scale_m=BENCHMARK_SCALE_M, intensity_full_scale=1.0, source=source,
+        points,
+        rng,
+        max_range_m=BENCHMARK_RANGE_M,
+        n_points=BENCHMARK_POINTS,
+        scale_m=BENCHMARK_SCALE_M,
+        intensity_full_scale=1.0,
+        source=source,
     )  # (8192, 4) in /100 units
     return np.ascontiguousarray(bench[:, :3], dtype=np.float32)
 
@@ -53,9 +63,11 @@ def describe(
 ) -> np.ndarray:
     """(B,) clouds (N_i, 3|4) in metres, sensor frame -> (B, D) float32 descriptors.
 
-    The model runs in eval mode under ``torch.inference_mode`` (its training flag is restored after);
+    The model runs in eval mode under ``torch.inference_mode`` (its training flag is restored
+    after);
     ``rng`` draws the padding points of short clouds (default: seed 0, so reruns are identical).
-    ``sources`` (file names) only improve error messages. A scan's descriptor does not depend on the other
+    ``sources`` (file names) only improve error messages. A scan's descriptor does not depend on
+    the other
     scans of its batch.
     """
     if batch_size < 1:

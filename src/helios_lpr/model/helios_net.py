@@ -1,4 +1,5 @@
-"""HeLiOS: quantise -> sparse FPN with local spherical attention -> SALAD (+ GeM token) -> descriptor."""
+"""HeLiOS: quantise -> sparse FPN with local spherical attention -> SALAD (+ GeM token) ->
+descriptor."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from helios_lpr.model.quantize import QUANTIZATION_STEP, quantize
 class HeliosNet(nn.Module):
     """Place-recognition network on benchmark-unit clouds.
 
-    ``forward(points)``: (B,) list of (N_i, 3|4) float32 tensors in /100 units -> (B, descriptor_dim).
+    ``forward(points)``: (B,) list of (N_i, 3|4) float32 tensors in /100 units -> (B,
+    descriptor_dim).
     ``aggregator`` maps (N, C) stride-4 features, (N,) scan index and B to (B, descriptor_dim).
     """
 
@@ -47,11 +49,16 @@ class HeliosNet(nn.Module):
 def build_salad(
     channels: int, num_clusters: int, cluster_dim: int, token_dim: int, **kwargs: Any
 ) -> nn.Module:
-    """SALAD with a GeM + MLP global token when ``token_dim`` > 0 (e = 0: no token, no GeM built)."""
+    """SALAD with a GeM + MLP global token when ``token_dim`` > 0 (e = 0: no token, no GeM
+    built)."""
     from helios_lpr.model.aggregation import SALAD
 
     return SALAD(
-        in_channels=channels, clusters=num_clusters, cluster_dim=cluster_dim, token_dim=token_dim, **kwargs
+        in_channels=channels,
+        clusters=num_clusters,
+        cluster_dim=cluster_dim,
+        token_dim=token_dim,
+        **kwargs,
     )
 
 
@@ -69,7 +76,8 @@ def build_helios(
     attention_kwargs: dict[str, Any] | None = None,
     aggregation_kwargs: dict[str, Any] | None = None,
 ) -> HeliosNet:
-    """HeLiOS with SALAD (m = num_clusters, l = cluster_dim, e = token_dim) -> m l + e dimensions."""
+    """HeLiOS with SALAD (m = num_clusters, l = cluster_dim, e = token_dim) -> m l + e
+    dimensions."""
     backbone = MinkFPN(
         in_channels=1,
         out_channels=feature_size,

@@ -15,9 +15,11 @@ def quantize(
 ) -> SparseTensor:
     """(B,) list of (N_i, >=3) float clouds in /100 units -> stride-1 SparseTensor with feature 1.
 
-    Voxel = floor(xyz / step); duplicate voxels of a scan are merged. All-zero points are dropped first:
+    Voxel = floor(xyz / step); duplicate voxels of a scan are merged. All-zero points are dropped
+    first:
     augmentation "removes" points by zeroing them, which would otherwise occupy the origin voxel
-    (NETWORK.md bug 7). Rows come out sorted by (batch, x, y, z), so the result does not depend on the
+    (NETWORK.md bug 7). Rows come out sorted by (batch, x, y, z), so the result does not depend on
+    the
     point order or on the other scans of the batch.
     """
     if len(points) == 0:
@@ -25,7 +27,9 @@ def quantize(
     keys = []
     for b, cloud in enumerate(points):
         if cloud.ndim != 2 or cloud.shape[1] < 3:
-            raise ValueError(f"scan {b}: expected an (N, 3) or (N, 4) array, got shape {tuple(cloud.shape)}")
+            raise ValueError(
+                f"scan {b}: expected an (N, 3) or (N, 4) array, got shape {tuple(cloud.shape)}"
+            )
         xyz = cloud[:, :3].to(device=device, dtype=torch.float32)
         if not bool(torch.isfinite(xyz).all()):
             raise ValueError(f"scan {b}: points contain NaN or inf")

@@ -1,6 +1,8 @@
-"""Model registry: one explicit dict from name to constructor (timm-style, no import-time discovery).
+"""Model registry: one explicit dict from name to constructor (timm-style, no import-time
+discovery).
 
-Constructors are referenced lazily (module path + function name) so that listing models imports nothing
+Constructors are referenced lazily (module path + function name) so that listing models imports
+nothing
 heavy. Add a model by adding one line to ``MODELS``.
 """
 
@@ -66,4 +68,6 @@ def build_model(name: str, **overrides: Any) -> nn.Module:
     try:
         return MODELS[name](**overrides)
     except TypeError as exc:  # unknown keyword: name the model in the message
-        raise ValueError(f"cannot build {name!r} with overrides {sorted(overrides)}: {exc}") from exc
+        raise ValueError(
+            f"cannot build {name!r} with overrides {sorted(overrides)}: {exc}"
+        ) from exc

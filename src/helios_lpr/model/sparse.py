@@ -1,15 +1,20 @@
 """Sparse voxel tensors and sparse convolutions in pure PyTorch (NETWORK.md 11.1).
 
 Coordinates are linearised into int64 keys with fixed bit fields (batch | x | y | z), so a neighbour
-query is one addition and one ``searchsorted`` over the sorted keys. Every convolution is described by a
-neighbour table ``nbr`` of shape (N_out, K): ``nbr[i, k]`` is the input row feeding output row i through
-kernel offset k, or N_in (a zero row) when that neighbour is empty. Tables are cached per (kind, kernel,
+query is one addition and one ``searchsorted`` over the sorted keys. Every convolution is described
+by a
+neighbour table ``nbr`` of shape (N_out, K): ``nbr[i, k]`` is the input row feeding output row i
+through
+kernel offset k, or N_in (a zero row) when that neighbour is empty. Tables are cached per (kind,
+kernel,
 stride) in ``SparseTensor.cache``, which all tensors sharing the same coordinates share.
 
 Algorithms that evaluate a table (``SparseConv.algorithm``):
-- ``"gemm"``: gather the dense (N_out, K * C_in) neighbour matrix (zeros for empty neighbours) and do one
+- ``"gemm"``: gather the dense (N_out, K * C_in) neighbour matrix (zeros for empty neighbours) and
+do one
   GEMM; fastest when that matrix is small (the stem on 1 channel, coarse levels);
-- ``"grouped"``: only the existing pairs, sorted by offset: one gather, one mm per offset on contiguous
+- ``"grouped"``: only the existing pairs, sorted by offset: one gather, one mm per offset on
+contiguous
   slices, one ``index_add_``; fastest on the fine levels where 60-80 % of the neighbours are empty;
 - ``"auto"`` (default): "gemm" or "grouped" by size;
 - ``"naive"``: the reference, one gather + mm + ``index_add`` per kernel offset in plain autograd.
@@ -30,12 +35,14 @@ from torch import nn
 _AXIS_BITS = 16
 _AXIS_OFFSET = 1 << (_AXIS_BITS - 1)
 _MAX_BATCH = 1 << 15
-# Coordinates must stay this far inside the key field so neighbour offsets (|delta| <= 2 x 16 x 2) never
+# Coordinates must stay this far inside the key field so neighbour offsets (|delta| <= 2 x 16 x 2)
+# never
 # carry into the next field.
 _COORD_LIMIT = _AXIS_OFFSET - 1024
 
 ALGORITHMS = ("auto", "gemm", "grouped", "naive")
-# "auto" uses one dense GEMM for few input channels (the k5 stem on the constant feature) or dense tables
+# "auto" uses one dense GEMM for few input channels (the k5 stem on the constant feature) or dense
+# tables
 # (most neighbours present) and the grouped pairs elsewhere; measured with benchmarks/inference.py.
 _AUTO_GEMM_MAX_CHANNELS = 4
 _AUTO_GEMM_MIN_DENSITY = 0.6
@@ -45,8 +52,10 @@ _AUTO_GEMM_MIN_DENSITY = 0.6
 class SparseTensor:
     """Voxels of a batch of scans at one tensor stride.
 
-    coords: (N, 4) int64 rows [batch, x, y, z]; x, y, z are integer voxel coordinates on the base grid
-        (1 unit = 1 base voxel = 1 m for HeLiOS), multiples of ``stride``; the sensor sits at the origin.
+    coords: (N, 4) int64 rows [batch, x, y, z]; x, y, z are integer voxel coordinates on the base
+    grid
+        (1 unit = 1 base voxel = 1 m for HeLiOS), multiples of ``stride``; the sensor sits at the
+        origin.
     feats: (N, C) features aligned with ``coords`` rows.
     stride: tensor stride in base voxels.
     batch_size: number of scans B (some may have no voxel at a coarse stride).
@@ -68,7 +77,7 @@ class SparseTensor:
         return self.coords[:, 0]
 
 
-# ------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # Keys and kernel maps
 
 
@@ -80,9 +89,10 @@ def coords_to_keys(coords: torch.Tensor) -> torch.Tensor:
         or int(coords[:, 0].max()) >= _MAX_BATCH
     ):
         raise ValueError(
-            f"sparse coordinates out of range: |x|, |y|, |z| must be < {_COORD_LIMIT} voxels and the batch "
-            f"index in [0, {_MAX_BATCH}); got max |xyz| {int(coords[:, 1:].abs().max())}, batch "
-            f"[{int(coords[:, 0].min())}, {int(coords[:, 0].max())}] (are the points in /100 units?)"
+            f"sparse coordinates out of range: |x|, |y|, |z| must be < {_COORD_LIMIT} voxels "
+            f"and the batch index in [0, {_MAX_BATCH}); got max |xyz| "
+            f"{int(coords[:, 1:].abs().max())}, batch [{int(coords[:, 0].min())}, "
+            f"{int(coords[:, 0].max())}] (are the points in /100 units?)"
         )
     shifted = coords[:, 1:] + _AXIS_OFFSET  # (N, 3), non-negative
     return (
@@ -129,7 +139,8 @@ def _lookup(x: SparseTensor, query_keys: torch.Tensor) -> torch.Tensor:
 
 
 def cube_offsets(kernel_size: int) -> torch.Tensor:
-    """(k^3, 3) int64 offsets in {-(k-1)/2 .. (k-1)/2}^3, x-major (index ((dx+r) k + (dy+r)) k + dz+r)."""
+    """(k^3, 3) int64 offsets in {-(k-1)/2 .. (k-1)/2}^3, x-major (index ((dx+r) k + (dy+r)) k +
+    dz+r)."""
     if kernel_size % 2 != 1:
         raise ValueError(f"submanifold kernels must be odd, got {kernel_size}")
     r = kernel_size // 2
@@ -138,17 +149,21 @@ def cube_offsets(kernel_size: int) -> torch.Tensor:
     return grid.reshape(-1, 3)
 
 
-# A dense lookup grid over the batch's bounding box replaces the sorted-key search when it has at most
+# A dense lookup grid over the batch's bounding box replaces the sorted-key search when it has at
+# most
 # this many cells (int32, 32 MB): one gather per query instead of a binary search.
 _DENSE_GRID_MAX_CELLS = 1 << 23
 
 
 def _dense_grid_neighbours(x: SparseTensor, offsets: torch.Tensor) -> torch.Tensor | None:
-    """(N, K) rows at coord + offset through a dense grid, or None when the grid would be too large."""
+    """(N, K) rows at coord + offset through a dense grid, or None when the grid would be too
+    large."""
     reach = int(offsets.abs().max())
     xyz = x.coords[:, 1:]
     low = xyz.min(dim=0).values - reach  # multiples of the stride, like every coordinate
-    dims = (xyz.max(dim=0).values + reach - low) // x.stride + 1  # (3,) cells per axis, padded by reach
+    dims = (
+        xyz.max(dim=0).values + reach - low
+    ) // x.stride + 1  # (3,) cells per axis, padded by reach
     cells = x.batch_size * int(dims.prod())
     if cells > _DENSE_GRID_MAX_CELLS:
         return None
@@ -159,11 +174,14 @@ def _dense_grid_neighbours(x: SparseTensor, offsets: torch.Tensor) -> torch.Tens
     grid[linear] = torch.arange(n, dtype=torch.int32, device=x.coords.device)
     step = offsets // x.stride  # (K, 3)
     delta = (step[:, 0] * dims[1] + step[:, 1]) * dims[2] + step[:, 2]  # (K,) linear offsets
-    return grid[linear[:, None] + delta[None, :]].to(torch.int64)  # (N, K); padding keeps it in-slab
+    return grid[linear[:, None] + delta[None, :]].to(
+        torch.int64
+    )  # (N, K); padding keeps it in-slab
 
 
 def submanifold_map(x: SparseTensor, kernel_size: int) -> torch.Tensor:
-    """(N, k^3) neighbour table of a stride-preserving conv: input row at coord_i + delta x stride."""
+    """(N, k^3) neighbour table of a stride-preserving conv: input row at coord_i + delta x
+    stride."""
     name = f"subm{kernel_size}"
     if name not in x.cache:
         offsets = cube_offsets(kernel_size).to(x.coords.device) * x.stride  # (K, 3)
@@ -187,12 +205,15 @@ class DownMap:
 
 
 def down_map(x: SparseTensor) -> DownMap:
-    """Parents floor(c / 2s) x 2s of x's voxels (floor, not truncation, for negative c), cached on x."""
+    """Parents floor(c / 2s) x 2s of x's voxels (floor, not truncation, for negative c), cached on
+    x."""
     if "down" not in x.cache:
         s = x.stride
         parent_xyz = torch.div(x.coords[:, 1:], 2 * s, rounding_mode="floor") * (2 * s)  # (N, 3)
         parent = torch.cat([x.coords[:, :1], parent_xyz], dim=1)  # (N, 4)
-        parent_keys, child_parent = torch.unique(coords_to_keys(parent), sorted=True, return_inverse=True)
+        parent_keys, child_parent = torch.unique(
+            coords_to_keys(parent), sorted=True, return_inverse=True
+        )
         bits = torch.div(x.coords[:, 1:] - parent_xyz, s, rounding_mode="floor")  # (N, 3) in {0, 1}
         child_offset = bits[:, 0] * 4 + bits[:, 1] * 2 + bits[:, 2]
         n = x.coords.shape[0]
@@ -203,7 +224,8 @@ def down_map(x: SparseTensor) -> DownMap:
 
 
 def up_map(coarse: SparseTensor, fine: SparseTensor) -> torch.Tensor:
-    """(N_fine, 8) table of the transposed conv: row i holds the parent of fine voxel i at its offset."""
+    """(N_fine, 8) table of the transposed conv: row i holds the parent of fine voxel i at its
+    offset."""
     parent, offset = _parents_in(coarse, fine)
     n_coarse = coarse.coords.shape[0]
     nbr = torch.full((fine.coords.shape[0], 8), n_coarse, dtype=torch.int64, device=parent.device)
@@ -222,15 +244,18 @@ def _parents_in(coarse: SparseTensor, fine: SparseTensor) -> tuple[torch.Tensor,
         # The coarse tensor was not made from `fine` by a down conv: look the parents up by key.
         parent_rows = _lookup(coarse, coords_to_keys(dmap.parent_coords))
         if bool((parent_rows == coarse.coords.shape[0]).any()):
-            raise ValueError("transposed conv: some fine voxels have no parent in the coarse tensor")
+            raise ValueError(
+                "transposed conv: some fine voxels have no parent in the coarse tensor"
+            )
         return parent_rows[dmap.child_parent], dmap.child_offset
     return dmap.child_parent, dmap.child_offset
 
 
-# ------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # Evaluating a neighbour table
 
-_GEMM_CHUNK_ELEMENTS = 1 << 23  # rows are processed in chunks of at most ~32 MB of gathered fp32
+# Rows are processed in chunks of at most ~32 MB of gathered fp32.
+_GEMM_CHUNK_ELEMENTS = 1 << 23
 
 
 def _row_chunks(n_rows: int, row_elements: int) -> list[slice]:
@@ -239,7 +264,8 @@ def _row_chunks(n_rows: int, row_elements: int) -> list[slice]:
 
 
 class _GatherGemm(torch.autograd.Function):
-    """out = gather(feats, nbr) (N_out, K C_in) @ W (K C_in, C_out); the gather is recomputed in backward."""
+    """out = gather(feats, nbr) (N_out, K C_in) @ W (K C_in, C_out); the gather is recomputed in
+    backward."""
 
     @staticmethod
     def forward(ctx, feats: torch.Tensor, weight: torch.Tensor, nbr: torch.Tensor) -> torch.Tensor:
@@ -283,9 +309,11 @@ class _GatherGemm(torch.autograd.Function):
 
 
 class _GroupedPairs(torch.autograd.Function):
-    """Only the existing (input, output) pairs: one gather, one mm per offset on slices, one scatter-add.
+    """Only the existing (input, output) pairs: one gather, one mm per offset on slices, one
+    scatter-add.
 
-    Pairs are sorted by kernel offset (``counts[k]`` pairs each), so each offset's rows are a contiguous
+    Pairs are sorted by kernel offset (``counts[k]`` pairs each), so each offset's rows are a
+    contiguous
     slice of the gathered matrix. The gather is recomputed in backward instead of being stored.
     """
 
@@ -296,7 +324,9 @@ class _GroupedPairs(torch.autograd.Function):
         start = 0
         for k, count in enumerate(counts):
             if count:
-                torch.mm(gathered[start : start + count], weight[k], out=products[start : start + count])
+                torch.mm(
+                    gathered[start : start + count], weight[k], out=products[start : start + count]
+                )
             start += count
         out = feats.new_zeros(n_out, weight.shape[2]).index_add_(0, out_rows, products)
         ctx.save_for_backward(feats, weight, in_rows, out_rows)
@@ -326,9 +356,12 @@ class _GroupedPairs(torch.autograd.Function):
 
 
 def _pairs(nbr: torch.Tensor, n_in: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
-    """(N_out, K) table -> (input rows, output rows) of the existing pairs sorted by offset, counts per offset."""
+    """(N_out, K) table -> (input rows, output rows) of the existing pairs sorted by offset, counts
+    per offset."""
     valid_t = (nbr < n_in).t()  # (K, N_out)
-    offset, out_rows = valid_t.nonzero(as_tuple=True)  # row-major: sorted by offset, then output row
+    offset, out_rows = valid_t.nonzero(
+        as_tuple=True
+    )  # row-major: sorted by offset, then output row
     in_rows = nbr[out_rows, offset]
     counts = valid_t.sum(dim=1).tolist()
     return in_rows, out_rows, counts
@@ -338,7 +371,7 @@ def apply_kernel_map(
     feats: torch.Tensor,
     weight: torch.Tensor,
     nbr: torch.Tensor,
-    algorithm: str = "gemm",
+    algorithm: str = "auto",
     pairs: tuple[torch.Tensor, torch.Tensor, list[int]] | None = None,
 ) -> torch.Tensor:
     """(N_in, C_in) features, (K, C_in, C_out) weights, (N_out, K) table -> (N_out, C_out).
@@ -363,12 +396,14 @@ def apply_kernel_map(
         for k in range(nbr.shape[1]):
             out_rows = (nbr[:, k] < n_in).nonzero().squeeze(1)
             if out_rows.numel():
-                out = out.index_add(0, out_rows, feats.index_select(0, nbr[out_rows, k]) @ weight[k])
+                out = out.index_add(
+                    0, out_rows, feats.index_select(0, nbr[out_rows, k]) @ weight[k]
+                )
         return out
     raise ValueError(f"unknown sparse conv algorithm {algorithm!r}; choose one of {ALGORITHMS}")
 
 
-# ------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # Modules
 
 
@@ -382,11 +417,14 @@ def _kaiming_fan_out(weight: torch.Tensor) -> None:
 class SparseConv(nn.Module):
     """Sparse 3-D convolution without bias.
 
-    kernel_size odd, stride 1: submanifold (output on the input voxels). kernel_size 2, stride 2: strided
+    kernel_size odd, stride 1: submanifold (output on the input voxels). kernel_size 2, stride 2:
+    strided
     conv onto the parent voxels floor(c / 2s) x 2s. kernel_size 1: per-voxel linear map.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1) -> None:
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1
+    ) -> None:
         super().__init__()
         if stride == 2 and kernel_size != 2:
             raise ValueError("strided sparse conv supports only kernel_size 2 (k2 s2)")
@@ -398,7 +436,9 @@ class SparseConv(nn.Module):
         self.kernel_size, self.stride = kernel_size, stride
         self.algorithm = "auto"
         volume = kernel_size**3
-        self.weight = nn.Parameter(torch.empty(volume, in_channels, out_channels))  # (K, C_in, C_out)
+        self.weight = nn.Parameter(
+            torch.empty(volume, in_channels, out_channels)
+        )  # (K, C_in, C_out)
         _kaiming_fan_out(self.weight)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
@@ -406,6 +446,10 @@ class SparseConv(nn.Module):
             raise ValueError(f"expected {self.in_channels} input channels, got {x.feats.shape[1]}")
         if self.kernel_size == 1:
             return x.replace_feats(x.feats @ self.weight[0])
+        if self.algorithm == "spconv":
+            from helios_lpr.model.spconv_backend import conv_forward
+
+            return conv_forward(self, x)
         if self.stride == 1:
             name = f"subm{self.kernel_size}"
             nbr = submanifold_map(x, self.kernel_size)
@@ -419,7 +463,8 @@ class SparseConv(nn.Module):
         return SparseTensor(dmap.parent_coords, feats, 2 * x.stride, x.batch_size)
 
     def _pairs(self, x: SparseTensor, name: str, nbr: torch.Tensor):
-        """The table as offset-sorted pairs (cached next to it) when the grouped algorithm may run."""
+        """The table as offset-sorted pairs (cached next to it) when the grouped algorithm may
+        run."""
         if self.algorithm not in ("auto", "grouped"):
             return None
         if f"{name}_pairs" not in x.cache:
@@ -436,7 +481,8 @@ class SparseConv(nn.Module):
 class SparseConvTranspose(nn.Module):
     """k2 s2 transposed conv from stride 2s back onto the existing voxels of a stride-s tensor.
 
-    Every fine voxel receives its parent's features through the weight of its offset (ME's transposed conv
+    Every fine voxel receives its parent's features through the weight of its offset (ME's
+    transposed conv
     with ``expand_coordinates=False``), so the sums are exact and no new voxels appear.
     """
 
@@ -451,9 +497,13 @@ class SparseConvTranspose(nn.Module):
 
     def forward(self, coarse: SparseTensor, fine: SparseTensor) -> SparseTensor:
         if coarse.feats.shape[1] != self.in_channels:
-            raise ValueError(f"expected {self.in_channels} input channels, got {coarse.feats.shape[1]}")
+            raise ValueError(
+                f"expected {self.in_channels} input channels, got {coarse.feats.shape[1]}"
+            )
         nbr = up_map(coarse, fine)
-        pairs = _pairs(nbr, coarse.coords.shape[0]) if self.algorithm in ("auto", "grouped") else None
+        pairs = (
+            _pairs(nbr, coarse.coords.shape[0]) if self.algorithm in ("auto", "grouped") else None
+        )
         feats = apply_kernel_map(coarse.feats, self.weight, nbr, self.algorithm, pairs=pairs)
         return SparseTensor(fine.coords, feats, fine.stride, fine.batch_size, fine.cache)
 
@@ -481,7 +531,8 @@ def segment_mean(feats: torch.Tensor, batch: torch.Tensor, batch_size: int) -> t
 
 
 def eca_kernel_size(channels: int, gamma: float = 2.0, beta: float = 1.0) -> int:
-    """ECA-Net's adaptive kernel: floor((log2 C + b) / gamma), made odd (3 for 32/64 ch., 5 for 128)."""
+    """ECA-Net's adaptive kernel: floor((log2 C + b) / gamma), made odd (3 for 32/64 ch., 5 for
+    128)."""
     t = int(abs((math.log2(channels) + beta) / gamma))
     return t if t % 2 else t + 1
 
@@ -501,9 +552,21 @@ class SparseECA(nn.Module):
 
 
 def set_conv_algorithm(module: nn.Module, algorithm: str) -> None:
-    """Switch every SparseConv and SparseConvTranspose inside ``module`` to ``algorithm`` (one of ``ALGORITHMS``)."""
-    if algorithm not in ALGORITHMS:
-        raise ValueError(f"unknown sparse conv algorithm {algorithm!r}; choose one of {ALGORITHMS}")
+    """Switch every SparseConv and SparseConvTranspose inside ``module`` to ``algorithm`` (one of
+    ``ALGORITHMS``)."""
+    if (
+        algorithm == "spconv"
+    ):  # optional CUDA backend for SparseConv; transposed convs stay on "auto"
+        from helios_lpr.model.spconv_backend import available
+
+        if not available():
+            raise RuntimeError("sparse conv algorithm 'spconv' needs CUDA and the spconv package")
+    elif algorithm not in ALGORITHMS:
+        raise ValueError(
+            f"unknown sparse conv algorithm {algorithm!r}; choose one of {ALGORITHMS} or 'spconv'"
+        )
     for m in module.modules():
-        if isinstance(m, (SparseConv, SparseConvTranspose)):
+        if isinstance(m, SparseConv):
             m.algorithm = algorithm
+        elif isinstance(m, SparseConvTranspose):
+            m.algorithm = "auto" if algorithm == "spconv" else algorithm

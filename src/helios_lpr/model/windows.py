@@ -1,5 +1,4 @@
-"""Window keys, spherical coordinates and relative-position indices of the local spherical
-transformer.
+"""Window keys, spherical coordinates and RPE indices of the local spherical transformer.
 
 NETWORK.md 3.2-3.5 and 11.2, with the fixes of section 10: windows are anchored at a fixed origin
 (cubic at voxel coordinate 0, spherical at (0 deg, 0 deg, 0)), theta wraps at 360 deg, RPE bins are
@@ -51,8 +50,8 @@ def window_indices(values: Tensor, size: tuple[float, float, float]) -> Tensor:
 def rpe_quant(values: Tensor, size: tuple[float, ...]) -> Tensor:
     """(N, k) positions -> (N, k) int64 bin of each position inside its window, in [0, 23].
 
-    quant = floor((p mod w) / (w / 24)); the clamp catches (p mod w) / (w / 24) rounding to 24 (bug
-    12).
+    quant = floor((p mod w) / (w / 24)); the clamp catches (p mod w) / (w / 24) rounding to 24
+    (NETWORK.md bug 12).
     """
     w = torch.tensor(size, dtype=torch.float64, device=values.device)
     offset = torch.remainder(values.to(torch.float64), w)
@@ -96,8 +95,9 @@ class WindowBucket:
     """Windows whose padded capacity is S tokens.
 
     tokens: (W, S) int64 token rows; padded slots repeat the window's first token (finite values).
-    valid: (W, S) bool, False on padded slots (the key-padding mask). rpe: (W, S, S, 3) int64 flat
-    table rows a * L + r_a(i, j) for query i, key j (None until requested).
+    valid: (W, S) bool, False on padded slots (the key-padding mask). rpe: (W, S, S, 3) int64 index
+    into ``WindowPlan.rpe_rows`` of the flat table row a * L + r_a(i, j) for query i, key j, axis a
+    (None until requested).
     """
 
     tokens: Tensor
@@ -112,8 +112,8 @@ class WindowPlan:
     buckets: size buckets (ascending capacity). tokens: (sum W S,) the buckets' token tables
     flattened and concatenated (one gather brings a level's features into window order); spans:
     (start, stop) of each bucket in it. gather_back: (N,) position of each token's valid slot in it
-    (one gather brings the outputs back). window_sizes: (num_windows,) tokens per window. coords: the
-    coordinate tensor the plan was built for (identity-checked by the cache).
+    (one gather brings the outputs back). window_sizes: (num_windows,) tokens per window. coords:
+    the coordinate tensor the plan was built for (identity-checked by the cache).
     """
 
     buckets: list[WindowBucket]
@@ -122,7 +122,9 @@ class WindowPlan:
     gather_back: Tensor
     window_sizes: Tensor
     coords: Tensor
-    rpe_rows: int = 0
+    table_rows: int = 0  # L of the RPE tables of this window kind
+    rpe_rows: Tensor | None = None  # (U,) flat table rows a * L + r that occur in this plan
+    positions: Tensor | None = None  # the positions the windows were cut from (reused by the RPE)
     _rpe_ready: bool = field(default=False, repr=False)
 
     def size_histogram(self) -> dict[int, int]:
@@ -216,8 +218,7 @@ class CubicWindows:
 
 @dataclass(frozen=True)
 class SphericalWindows:
-    """Spherical windows (theta_deg, beta_deg, r units) anchored at (0, 0, 0); r = inf: full-radius
-    wedges."""
+    """Spherical windows (theta_deg, beta_deg, r units) anchored at (0, 0, 0); r = inf: wedges."""
 
     theta_deg: float
     beta_deg: float
@@ -233,13 +234,15 @@ class SphericalWindows:
 
     def plan(self, coords: Tensor, bucketing: Bucketing) -> WindowPlan:
         sph = spherical_coords(coords[:, 1:])
-        key = linear_window_key(
-            coords[:, 0], window_indices(sph, (self.theta_deg, self.beta_deg, self.r))
+        size = (self.theta_deg, self.beta_deg, self.r)
+        plan = group_windows(
+            linear_window_key(coords[:, 0], window_indices(sph, size)), coords, bucketing
         )
-        return group_windows(key, coords, bucketing)
+        plan.positions = sph
+        return plan
 
     def add_rpe(self, plan: WindowPlan) -> None:
-        sph = spherical_coords(plan.coords[:, 1:])
+        sph = plan.positions if plan.positions is not None else spherical_coords(plan.coords[:, 1:])
         quant = rpe_quant(
             sph[:, :2], (self.theta_deg, self.beta_deg)
         )  # angles: bins inside the window
@@ -268,10 +271,11 @@ def cached_plan(
     plan = cache.get(key)
     if plan is None or plan.coords is not coords:
         plan = windows.plan(coords, bucketing)
-        plan.rpe_rows = windows.table_rows
+        plan.table_rows = windows.table_rows
         cache[key] = plan
     if rpe and not plan._rpe_ready:
         windows.add_rpe(plan)
+        _compact_rpe(plan)
         plan._rpe_ready = True
     return plan
 
@@ -282,3 +286,14 @@ def expanded_angles(
     """Spherical window angles at ``level``: x expansion^level (r is never expanded)."""
     factor = expansion**level
     return (angles_deg[0] * factor, angles_deg[1] * factor)
+
+
+def _compact_rpe(plan: WindowPlan) -> None:
+    """Renumber the buckets' flat RPE rows to the U rows that occur (few at coarse strides: the
+    cubic branch at stride 2 uses 9 of 141), so the attention projects onto U rows, not 3 L."""
+    used = torch.unique(torch.cat([b.rpe.reshape(-1) for b in plan.buckets]))  # (U,) sorted
+    compact = torch.full((3 * plan.table_rows,), -1, dtype=torch.int64, device=used.device)
+    compact[used] = torch.arange(used.shape[0], device=used.device)
+    for bucket in plan.buckets:
+        bucket.rpe = compact[bucket.rpe]
+    plan.rpe_rows = used

@@ -5,9 +5,10 @@ Steps (the cost grows with the number of pairs inside the gate, not with N^2):
      KD-tree over positions; farther pairs are 0 without computing: the authors' 200 m gate);
   2. every scan is read, moved to the world frame and voxelised once;
   3. for each scan t (the "destination"): one KD-tree over its centroids, built once, and one
-     vectorised query with the centroids of all its candidate partners, pre-filtered by a dilated
-     occupancy grid of t (a point outside every 3x3x3 block of tau-sized cells around t's
-     centroids cannot be within tau); this gives the counts m(s -> t) for all partners s at once;
+     vectorised query with the centroids of all its candidate partners; an occupancy grid of t
+     (cells tau / 3 wide) settles most points first: a centroid in a nearby cell is a sure match,
+     none within reach a sure miss (exact cell-distance bounds); the rest go to the KD-tree;
+     this gives the counts m(s -> t) for all partners s at once;
   4. Eq. 3 per pair from m(s -> t), m(t -> s) and the voxelised sizes, written to (s, t), (t, s).
 Destinations are processed in chunks by a thread pool (cKDTree queries release the GIL), so memory
 is the voxelised clouds plus one chunk of queries.
@@ -22,6 +23,7 @@ import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -157,10 +159,11 @@ class _Clouds:
     """Voxelised world-frame clouds of the scans in use, concatenated: scan s =
     points[start[s]:start[s+1]]."""
 
-    points: np.ndarray  # (P, 3) float64 centroids
-    cells: np.ndarray  # (P, 3) int32 cell of each centroid on the tau grid (for the pre-filter)
+    points: np.ndarray  # (P, 3) float64 centroids, each scan's sorted by cell x
+    cells: np.ndarray  # (P, 3) int32 cell of each centroid, cells tau / 3 wide (pre-filter)
     start: np.ndarray  # (N + 1,) int64
     sizes: np.ndarray  # (N,) int64 voxelised counts
+    xkey: np.ndarray  # (P,) int64 scan << 32 | cell x: ascending, to cut x ranges by bisection
 
 
 def overlap_matrix(
@@ -240,8 +243,12 @@ def _voxelise_all(
         if scan.ndim != 2 or scan.shape[1] < 3:
             raise ValueError(f"{paths[i]}: scan must be (N, 3+) points, got shape {scan.shape}")
         xyz = scan[:, :3].astype(np.float64) @ poses[i, :3, :3].T + poses[i, :3, 3]  # (N, 3) world
-        return voxelise(xyz, voxel_m)
+        centroids = voxelise(xyz, voxel_m)
+        # Order inside a scan does not change Eq. 3; sorting by cell x lets a destination take
+        # each partner's points within its x range as one slice.
+        return centroids[np.argsort(np.floor(centroids[:, 0] / cell_m), kind="stable")]
 
+    cell_m = tau_m * CELL_FRACTION
     todo = np.flatnonzero(needed)
     clouds: list[np.ndarray] = [np.zeros((0, 3))] * len(paths)
     with ThreadPoolExecutor(max_workers=workers) as pool:
@@ -252,12 +259,14 @@ def _voxelise_all(
         bar.close()
     sizes = np.array([len(c) for c in clouds], dtype=np.int64)
     points = np.concatenate(clouds) if len(clouds) else np.zeros((0, 3))
-    return _Clouds(
-        points,
-        np.floor(points / tau_m).astype(np.int32),
-        np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
-        sizes,
-    )
+    cells = np.floor(points / cell_m)
+    if len(cells) and np.abs(cells).max() >= 2**30:
+        raise ValueError(f"world coordinates up to {np.abs(points).max():.3g} m: too far from 0")
+    cells = cells.astype(np.int32)  # (P, 3)
+    scan_of = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
+    xkey = (scan_of << 32) | (cells[:, 0].astype(np.int64) + 2**30)
+    start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    return _Clouds(points, cells, start, sizes, xkey)
 
 
 def _count_all(
@@ -296,44 +305,66 @@ def _count_into(clouds: _Clouds, t: int, sources: np.ndarray, tau_m: float) -> n
     t_pts = clouds.points[clouds.start[t] : clouds.start[t + 1]]
     if len(t_pts) == 0:
         return np.zeros(len(sources), dtype=np.int64)
-    # Gather the sources' centroids with one index array: scan k contributes start[k] .. start[k+1].
-    lengths = clouds.sizes[sources]
-    label = np.repeat(
-        np.arange(len(sources)), lengths
-    )  # (Q,) which source a query point belongs to
-    idx = np.arange(int(lengths.sum())) + np.repeat(
-        clouds.start[sources] - np.cumsum(lengths) + lengths, lengths
-    )
-    keep = _near_cells(clouds.cells[clouds.start[t] : clouds.start[t + 1]], clouds.cells[idx])
-    idx, label = idx[keep], label[keep]
-    if len(idx) == 0:
-        return np.zeros(len(sources), dtype=np.int64)
-    dist, _ = cKDTree(t_pts).query(
-        clouds.points[idx], k=1, distance_upper_bound=match_radius(tau_m)
-    )
-    return np.bincount(label[dist < tau_m], minlength=len(sources)).astype(np.int64)
+    t_cells = clouds.cells[clouds.start[t] : clouds.start[t + 1]]
+    # Each source's points inside t's x range (plus the reach) are one slice: bisect the keys.
+    x_lo = np.int64(t_cells[:, 0].min()) - REACH_CELLS + 2**30
+    x_hi = np.int64(t_cells[:, 0].max()) + REACH_CELLS + 2**30
+    first = np.searchsorted(clouds.xkey, (sources << 32) | x_lo, side="left")
+    stop = np.searchsorted(clouds.xkey, (sources << 32) | x_hi, side="right")
+    lengths = stop - first
+    label = np.repeat(np.arange(len(sources)), lengths)  # (Q,) source of each query point
+    idx = np.arange(int(lengths.sum())) + np.repeat(first - np.cumsum(lengths) + lengths, lengths)
+    verdict = _grid_verdict(t_cells, clouds.cells[idx])
+    counts = np.bincount(label[verdict == SURE], minlength=len(sources))
+    maybe = verdict == MAYBE
+    if maybe.any():
+        dist, _ = cKDTree(t_pts).query(
+            clouds.points[idx[maybe]], k=1, distance_upper_bound=match_radius(tau_m)
+        )
+        counts += np.bincount(label[maybe][dist < tau_m], minlength=len(sources))
+    return counts.astype(np.int64)
 
 
-def _near_cells(t_cells: np.ndarray, q_cells: np.ndarray) -> np.ndarray:
-    """(Q,) bool: query cell within one cell (3x3x3 block) of a cell holding a destination centroid.
+NO, MAYBE, SURE = 0, 1, 2
+# The pre-filter grid: cells of tau / K (a hair less: rounding in floor() cannot break the bounds).
+# Two points in cells offset by d (per axis) are closer than s * sqrt(sum((|d| + 1)^2)) and farther
+# than s * sqrt(sum(max(|d| - 1, 0)^2)). So a destination centroid at an offset with the first sum
+# <= K^2 is a sure match (< K s < tau); with the second sum > K^2 for every centroid, a sure miss.
+CELLS_PER_TAU = 4
+CELL_FRACTION = (1.0 - 1e-9) / CELLS_PER_TAU
+REACH_CELLS = CELLS_PER_TAU + 1
 
-    Cells are tau wide, so a point closer than tau to a centroid lies in such a block: the filter is
-    exact.
+
+@lru_cache(maxsize=1)
+def _stencils() -> tuple[np.ndarray, np.ndarray]:
+    """(K_sure, 3) and (K_maybe, 3) int64 cell offsets (57 and 667 of them for K = 4)."""
+    r = np.arange(-REACH_CELLS, REACH_CELLS + 1)
+    d = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)  # (R^3, 3)
+    k2 = CELLS_PER_TAU**2
+    sure = ((np.abs(d) + 1) ** 2).sum(axis=1) <= k2
+    maybe = (np.maximum(np.abs(d) - 1, 0) ** 2).sum(axis=1) <= k2
+    return d[sure], d[maybe]
+
+
+def _grid_verdict(t_cells: np.ndarray, q_cells: np.ndarray) -> np.ndarray:
+    """(Q,) uint8 NO / MAYBE / SURE for query cells against the destination's occupied cells.
+
+    Exact (see the stencils above); the KD-tree decides only the MAYBE points.
     """
-    lo = t_cells.min(axis=0) - 1
-    shape = t_cells.max(axis=0) + 2 - lo  # dilated box of the destination, in cells
-    grid = np.zeros(shape + 2, dtype=bool)  # one guard cell each side for the dilation
-    occ = t_cells - lo + 1
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            for dz in (-1, 0, 1):
-                grid[occ[:, 0] + dx, occ[:, 1] + dy, occ[:, 2] + dz] = True
-    rel = q_cells - lo + 1  # (Q, 3)
-    inside = np.all((rel >= 0) & (rel < np.array(grid.shape)), axis=1)
-    keep = np.zeros(len(q_cells), dtype=bool)
-    r = rel[inside]
-    keep[inside] = grid[r[:, 0], r[:, 1], r[:, 2]]
-    return keep
+    sure_d, maybe_d = _stencils()
+    lo = t_cells.min(axis=0).astype(np.int64) - REACH_CELLS
+    shape = t_cells.max(axis=0).astype(np.int64) + REACH_CELLS + 1 - lo  # (3,) box of t, in cells
+    strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
+    rel_t = (t_cells - lo).astype(np.int64)  # (V, 3), every stencil offset stays inside the box
+    occ = np.unique(rel_t[:, 0] * strides[0] + rel_t[:, 1] * strides[1] + rel_t[:, 2])
+    flat = np.zeros(int(np.prod(shape)) + 1, dtype=np.uint8)  # last entry: outside the box
+    flat[(occ[:, None] + maybe_d @ strides).ravel()] = MAYBE  # (V * K_maybe,)
+    flat[(occ[:, None] + sure_d @ strides).ravel()] = SURE
+    rel = q_cells.astype(np.int64) - lo  # (Q, 3)
+    inside = np.all(rel.view(np.uint64) < shape.astype(np.uint64), axis=1)  # negatives wrap
+    key = rel[:, 0] * strides[0] + rel[:, 1] * strides[1] + rel[:, 2]
+    key[~inside] = len(flat) - 1
+    return flat[key]
 
 
 def _pair_values(

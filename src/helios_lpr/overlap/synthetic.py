@@ -45,25 +45,36 @@ class City:
 
 
 def make_city(
-    rng: np.random.Generator, extent_m: float, pitch_m: float = 100.0, street_m: float = 20.0
+    rng: np.random.Generator,
+    extent_m: float,
+    pitch_m: float = 100.0,
+    street_m: float = 20.0,
+    periodic: bool = False,
 ) -> City:
     """Blocks of ``pitch_m`` with streets of ``street_m`` along x = k pitch and y = k pitch, 2x2
-    buildings a block."""
+    buildings a block; ``periodic``: every block the same (the world repeats every pitch)."""
     n = int(np.ceil(extent_m / pitch_m)) + 2
     lo, hi = [], []
     half = (pitch_m - street_m) / 2.0
+    # gaps: alleys between the buildings of a block; heights in metres
+    shared = (rng.uniform(0.0, 6.0, size=(2, 2, 2)), rng.uniform(6.0, 30.0, size=(2, 2)))
     for bx in range(-1, n):
         for by in range(-1, n):
             x0, y0 = bx * pitch_m + street_m / 2.0, by * pitch_m + street_m / 2.0
+            gaps, heights = (
+                shared
+                if periodic
+                else (rng.uniform(0.0, 6.0, size=(2, 2, 2)), rng.uniform(6.0, 30.0, size=(2, 2)))
+            )
             for sx in (0, 1):
                 for sy in (0, 1):
-                    gap = rng.uniform(0.0, 6.0, size=2)  # alleys between the buildings of a block
+                    gap = gaps[sx, sy]
                     lo.append([x0 + sx * half + gap[0] * sx, y0 + sy * half + gap[1] * sy, 0.0])
                     hi.append(
                         [
                             x0 + (sx + 1) * half - gap[0] * (1 - sx),
                             y0 + (sy + 1) * half - gap[1] * (1 - sy),
-                            rng.uniform(6.0, 30.0),
+                            heights[sx, sy],
                         ]
                     )
     return City(np.asarray(lo), np.asarray(hi), pitch_m, street_m)

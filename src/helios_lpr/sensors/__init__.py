@@ -9,11 +9,14 @@ from helios_lpr.sensors.ouster import OS1_64, OS2_128
 from helios_lpr.sensors.specs import RayPattern, SensorSpec
 from helios_lpr.sensors.velodyne import HDL64, VLP16
 
-SENSOR_SPECS: dict[str, SensorSpec] = {s.name: s for s in (AEVA, AVIA, OS2_128, VLP16, OS1_64, HDL64)}
+SENSOR_SPECS: dict[str, SensorSpec] = {
+    s.name: s for s in (AEVA, AVIA, OS2_128, VLP16, OS1_64, HDL64)
+}
 
 
 def get_sensor(name: str) -> SensorSpec:
-    """The spec of a sensor by folder token (`Aeva`, `Avia`, `Ouster`, `Velodyne`, `OS1`, `HDL64`)."""
+    """The spec of a sensor by folder token (`Aeva`, `Avia`, `Ouster`, `Velodyne`, `OS1`,
+    `HDL64`)."""
     try:
         return SENSOR_SPECS[name]
     except KeyError:

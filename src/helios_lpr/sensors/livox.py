@@ -1,8 +1,10 @@
 """Livox Avia non-repetitive rosette: the two-wedge parametric model of SENSORS.md 4.
 
 In sine space s = sin(az) cos(el) + i sin(el), laser b at sensor time t follows
-s_b(t) = i d_b - a1 e^{i 2 pi f1 t} - a2 e^{i 2 pi f2 t} - a3 e^{i 2 pi (2 f1 - f2) t} - a4 e^{i 2 pi (2 f2 - f1) t}.
-A frame starts at a random pattern time tau in [0, period), so consecutive frames cover different cells.
+s_b(t) = i d_b - a1 e^{i 2 pi f1 t} - a2 e^{i 2 pi f2 t} - a3 e^{i 2 pi (2 f1 - f2) t} - a4 e^{i 2
+pi (2 f2 - f1) t}.
+A frame starts at a random pattern time tau in [0, period), so consecutive frames cover different
+cells.
 """
 
 from __future__ import annotations
@@ -25,7 +27,10 @@ def avia_sine_space(time_s: np.ndarray) -> np.ndarray:
     f1, f2 = AVIA_F1_HZ, AVIA_F2_HZ
     w = 2j * np.pi * time_s[:, None]  # (T, 1)
     base = (
-        -a1 * np.exp(w * f1) - a2 * np.exp(w * f2) - a3 * np.exp(w * (2 * f1 - f2)) - a4 * np.exp(w * (2 * f2 - f1))
+        -a1 * np.exp(w * f1)
+        - a2 * np.exp(w * f2)
+        - a3 * np.exp(w * (2 * f1 - f2))
+        - a4 * np.exp(w * (2 * f2 - f1))
     )
     return base + 1j * AVIA_LASER_OFFSETS[None, :]  # (T, 6)
 

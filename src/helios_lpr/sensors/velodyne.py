@@ -1,4 +1,5 @@
-"""Velodyne VLP-16 (HeLiPR) and HDL-64E (KITTI, for the realism check) ray patterns (SENSORS.md 3)."""
+"""Velodyne VLP-16 (HeLiPR) and HDL-64E (KITTI, for the realism check) ray patterns (SENSORS.md
+3)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ VLP16_FIRING_US = 2.304  # between two lasers of a cycle
 VLP16_CYCLE_US = 55.296  # 16 x 2.304 us + 18.43 us idle
 VLP16_COLUMNS = 1800  # 600 rpm: 0.2 deg steps
 
-# HDL-64E: two blocks of 32 lasers (upper +2 .. -8.33 deg, lower -8.83 .. -24.9 deg); an even spacing inside
+# HDL-64E: two blocks of 32 lasers (upper +2 .. -8.33 deg, lower -8.83 .. -24.9 deg); an even
+# spacing inside
 # each block approximates the per-unit calibration, which is not uniform.
 HDL64_ELEVATIONS_DEG = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)])
 HDL64_COLUMNS = 2083  # about 0.173 deg at 10 Hz: ~133k slots, ~120k returns in a KITTI frame
@@ -31,7 +33,8 @@ def spinning_pattern(
 ) -> RayPattern:
     """Rays of a clockwise-spinning multi-beam sensor (Velodyne spins clockwise seen from above).
 
-    The azimuth of each firing follows its own time, so lasers fired later in a cycle sit slightly further
+    The azimuth of each firing follows its own time, so lasers fired later in a cycle sit slightly
+    further
     round. Channel = the ROS `ring` (0 = lowest beam), as in HeLiPR.
     """
     beams = len(elevations_deg)

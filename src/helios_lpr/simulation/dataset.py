@@ -1,9 +1,13 @@
 """`simulate()`: write a whole simulated dataset root in the benchmark layout (DEVELOPING.md).
 
-Per place: build the world, plan every session's route, then for each session build its scene and, at
-each 5 m keyframe, place the moving objects and scan with every sensor (all sensors share the frame stamp).
-Scans go through `io.preprocess.to_benchmark` and `io.benchmark.write_sequence`. Every random stream is
-derived from (seed, place, session, purpose[, keyframe, sensor]), so the output does not depend on the
+Per place: build the world, plan every session's route, then for each session build its scene and,
+at
+each 5 m keyframe, place the moving objects and scan with every sensor (all sensors share the frame
+stamp).
+Scans go through `io.preprocess.to_benchmark` and `io.benchmark.write_sequence`. Every random stream
+is
+derived from (seed, place, session, purpose[, keyframe, sensor]), so the output does not depend on
+the
 number of workers or on the order of the work: the same seed gives byte-identical files.
 """
 
@@ -19,8 +23,15 @@ import numpy as np
 
 from helios_lpr.sensors import get_sensor, mounting_pose
 from helios_lpr.simulation.presets import DatasetSpec, PlaceSpec, get_preset
+from helios_lpr.simulation.raw import write_raw_frame
 from helios_lpr.simulation.raycast import scan_full
-from helios_lpr.simulation.session import Route, dynamic_scene, make_route, make_session, session_path
+from helios_lpr.simulation.session import (
+    Route,
+    dynamic_scene,
+    make_route,
+    make_session,
+    session_path,
+)
 from helios_lpr.simulation.world import World, build_world
 
 BASE_STAMP_NS = 1_690_000_000_000_000_000  # 2023-07-22, the HeLiPR era
@@ -28,6 +39,7 @@ DAY_NS = 86_400 * 10**9
 FRAME_NS = 100_000_000
 _PURPOSE = {"world": 0, "route": 1, "session": 2, "dynamic": 3, "sensor": 4}
 _SENSOR_CODE = {"Aeva": 0, "Avia": 1, "Ouster": 2, "Velodyne": 3, "OS1": 4, "HDL64": 5}
+_RAW_SENSORS = ("Aeva", "Avia", "Ouster", "Velodyne")  # the HeLiPR raw layouts
 
 
 def stream(seed: int, place: int, *keys: int | str) -> np.random.Generator:
@@ -58,38 +70,61 @@ def plan_place(spec: PlaceSpec, place_index: int, seed: int, keyframe_m: float =
         rng = stream(seed, place_index, "route", s)
         path = session_path(world.roads, s, spec.route_m, rng, first)
         first = path if first is None else first
-        route = make_route(world, path, rng)
+        route = make_route(world, path, rng, max_length_m=spec.route_m)
         routes.append(route)
         keyframes.append(select_keyframes(route.positions_m[:, :2], keyframe_m))
     return PlacePlan(spec, world, routes, keyframes)
 
 
 def write_place(
-    plan: PlacePlan, place_index: int, seed: int, root: Path, sensors: tuple[str, ...],
+    plan: PlacePlan,
+    place_index: int,
+    seed: int,
+    root: Path,
+    sensors: tuple[str, ...],
     tick: Callable[[int], None] | None = None,
+    write_raw: bool = False,
+    voxel_search: str = "bisect",
 ) -> dict:
-    """Scan and write every session x sensor folder of a place; returns its manifest entry."""
+    """Scan and write every session x sensor folder of a place; returns its manifest entry.
+
+    write_raw also writes the full-resolution frames in the HeLiPR raw layouts under `root/raw/`.
+    voxel_search: the voxel-size search of `to_benchmark`; "bisect" picks the toolbox's size (IO
+    tests and docs/BENCHMARKS.md) several times faster than the step-by-step "linear" walk.
+    """
     from helios_lpr.io.benchmark import write_sequence
     from helios_lpr.io.preprocess import crop_livox_fov, to_benchmark
 
     spec = plan.spec
     folders: dict[str, int] = {}
-    for s, (route, keys) in enumerate(zip(plan.routes, plan.keyframes)):
+    for s, (route, keys) in enumerate(zip(plan.routes, plan.keyframes, strict=True)):
         session = make_session(plan.world, s, stream(seed, place_index, "session", s))
         stamps = BASE_STAMP_NS + (place_index * 40 + s) * DAY_NS + keys.astype(np.int64) * FRAME_NS
         scans: dict[str, list[np.ndarray]] = {name: [] for name in sensors}
         poses: dict[str, list[np.ndarray]] = {name: [] for name in sensors}
         for k, frame in enumerate(keys):
-            dyn = dynamic_scene(plan.world, route, int(frame), stream(seed, place_index, "dynamic", s, k))
+            dyn = dynamic_scene(
+                plan.world, route, int(frame), stream(seed, place_index, "dynamic", s, k)
+            )
             scenes = [session.scene] + ([dyn] if dyn is not None else [])
             for name in sensors:
                 rng = stream(seed, place_index, "sensor", s, k, name)
                 pose = route.poses[frame] @ mounting_pose(name)
                 result = scan_full(scenes, get_sensor(name), pose, rng)
                 where = f"{spec.name}{s + 1:02d}-{name} frame {int(frame)}"
-                points = crop_livox_fov(result.points) if name == "Avia" else result.points  # toolbox step 2
-                scans[name].append(to_benchmark(points, rng, intensity_full_scale=1.0, source=where))
+                points = (
+                    crop_livox_fov(result.points) if name == "Avia" else result.points
+                )  # toolbox step 2
+                bench = to_benchmark(
+                    points, rng, intensity_full_scale=1.0, source=where, search=voxel_search
+                )
+                scans[name].append(bench)
                 poses[name].append(pose)
+                if write_raw and name in _RAW_SENSORS:
+                    velocity = pose[:3, :3].T @ route_velocity(route, int(frame))  # sensor frame
+                    write_raw_frame(
+                        root, f"{spec.name}{s + 1:02d}", name, int(stamps[k]), result, velocity, rng
+                    )
             if tick is not None:
                 tick(len(sensors))
         for name in sensors:
@@ -100,10 +135,18 @@ def write_place(
     return {"kind": spec.kind, "split": spec.split, "sessions": spec.sessions, "folders": folders}
 
 
+def route_velocity(route: Route, frame: int) -> np.ndarray:
+    """(3,) world velocity of the vehicle at a 10 Hz frame (finite difference)."""
+    pos = route.positions_m
+    a, b = max(frame - 1, 0), min(frame + 1, len(pos) - 1)
+    return (pos[b] - pos[a]) / max((b - a) * FRAME_NS * 1e-9, 1e-9)
+
+
 def _place_job(args: tuple) -> tuple[str, dict]:
-    spec, place_index, seed, root, sensors, keyframe_m = args
+    spec, place_index, seed, root, sensors, keyframe_m, write_raw, search = args
     plan = plan_place(spec, place_index, seed, keyframe_m)
-    return spec.name, write_place(plan, place_index, seed, Path(root), sensors)
+    entry = write_place(plan, place_index, seed, Path(root), sensors, None, write_raw, search)
+    return spec.name, entry
 
 
 def simulate(
@@ -112,10 +155,12 @@ def simulate(
     seed: int = 0,
     progress: bool = True,
     workers: int = 1,
+    write_raw: bool | None = None,
 ) -> Path:
-    """Write a simulated dataset root (`dataset.json` + `<split>/<Place><NN>-<Sensor>/`); returns it.
+    """Write a simulated dataset root (`dataset.json` + `<split>/<Place><NN>-<Sensor>/`).
 
-    workers > 1 simulates places in parallel processes (same files as workers = 1).
+    workers > 1 simulates places in parallel processes (same files as workers = 1). write_raw
+    (default: the spec's) adds full-resolution HeLiPR raw frames under `raw/`. Returns the root.
     """
     from tqdm import tqdm
 
@@ -124,18 +169,29 @@ def simulate(
         get_sensor(name)  # fail before any work on an unknown sensor
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
+    raw = spec.write_raw if write_raw is None else write_raw
     entries: dict[str, dict] = {}
     if workers <= 1:
         plans = [plan_place(p, i, seed, spec.keyframe_m) for i, p in enumerate(spec.places)]
         total = sum(len(k) for plan in plans for k in plan.keyframes) * len(spec.sensors)
-        with tqdm(total=total, desc=f"simulate {spec.name}", unit="scan", disable=not progress) as bar:
-            for i, plan in enumerate(plans):
-                entries[plan.spec.name] = write_place(plan, i, seed, root, spec.sensors, tick=bar.update)
-    else:
-        jobs = [(p, i, seed, str(root), spec.sensors, spec.keyframe_m) for i, p in enumerate(spec.places)]
-        with ProcessPoolExecutor(max_workers=workers) as pool, tqdm(
-            total=len(jobs), desc=f"simulate {spec.name}", unit="place", disable=not progress
+        with tqdm(
+            total=total, desc=f"simulate {spec.name}", unit="scan", disable=not progress
         ) as bar:
+            for i, plan in enumerate(plans):
+                entries[plan.spec.name] = write_place(
+                    plan, i, seed, root, spec.sensors, bar.update, raw, spec.voxel_search
+                )
+    else:
+        jobs = [
+            (p, i, seed, str(root), spec.sensors, spec.keyframe_m, raw, spec.voxel_search)
+            for i, p in enumerate(spec.places)
+        ]
+        with (
+            ProcessPoolExecutor(max_workers=workers) as pool,
+            tqdm(
+                total=len(jobs), desc=f"simulate {spec.name}", unit="place", disable=not progress
+            ) as bar,
+        ):
             for name, entry in pool.map(_place_job, jobs):
                 entries[name] = entry
                 bar.update(1)
@@ -144,7 +200,8 @@ def simulate(
 
 
 def write_manifest(root: Path, spec: DatasetSpec, seed: int, entries: dict[str, dict]) -> Path:
-    """dataset.json: preset, seed, sensors, and per split the places with their folders and scan counts."""
+    """dataset.json: preset, seed, sensors, and per split the places with their folders and scan
+    counts."""
     splits: dict[str, dict] = {}
     for place in spec.places:
         entry = entries[place.name]

@@ -1,8 +1,10 @@
 """Triangle soups tagged with materials: the primitives worlds are built from.
 
 A `MeshParts` is (V, 3) vertices, (F, 3) faces, per-face material id, reflectivity and pass-through
-probability (porous foliage and fences let a share of rays through). Primitives are generated directly as
-numpy arrays (no per-object trimesh concatenation), so a world of ~10^5 triangles builds in well under a
+probability (porous foliage and fences let a share of rays through). Primitives are generated
+directly as
+numpy arrays (no per-object trimesh concatenation), so a world of ~10^5 triangles builds in well
+under a
 second; `trimesh` supplies the icosphere and cylinder templates.
 """
 
@@ -33,7 +35,8 @@ class Material(IntEnum):
     CONCRETE = 14  # bridges, piers, kerbs of the island
 
 
-# Mean Lambertian reflectivity (0..1) and log-normal spread per material: the intensity model and the
+# Mean Lambertian reflectivity (0..1) and log-normal spread per material: the intensity model and
+# the
 # reflectivity-dependent maximum range both read it.
 REFLECTIVITY: dict[Material, tuple[float, float]] = {
     Material.ASPHALT: (0.12, 0.25),
@@ -71,7 +74,10 @@ class MeshParts:
     @staticmethod
     def empty() -> MeshParts:
         return MeshParts(
-            np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.uint8), np.zeros(0, np.float32),
+            np.zeros((0, 3)),
+            np.zeros((0, 3), np.int64),
+            np.zeros(0, np.uint8),
+            np.zeros(0, np.float32),
             np.zeros(0, np.float32),
         )
 
@@ -91,7 +97,7 @@ def concatenate(parts: list[MeshParts]) -> MeshParts:
     offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
     return MeshParts(
         np.concatenate([p.vertices for p in parts]),
-        np.concatenate([p.faces + o for p, o in zip(parts, offsets)]),
+        np.concatenate([p.faces + o for p, o in zip(parts, offsets, strict=True)]),
         np.concatenate([p.material for p in parts]),
         np.concatenate([p.reflectivity for p in parts]),
         np.concatenate([p.pass_prob for p in parts]),
@@ -130,40 +136,85 @@ class MeshBuilder:
         pass_prob: float = 0.0,
     ) -> None:
         """Axis-aligned box of `size` (length, width, height) rotated by yaw about its centre."""
-        self.add(*box_arrays(np.asarray(centre, float), np.asarray(size, float), yaw_rad), material, pass_prob)
+        self.add(
+            *box_arrays(np.asarray(centre, float), np.asarray(size, float), yaw_rad),
+            material,
+            pass_prob,
+        )
 
     def cylinder(
-        self, base: np.ndarray, radius_m: float, height_m: float, material: Material, sections: int = 8
+        self,
+        base: np.ndarray,
+        radius_m: float,
+        height_m: float,
+        material: Material,
+        sections: int = 8,
     ) -> None:
         verts, faces = _cylinder_template(sections)
         verts = verts * np.array([radius_m, radius_m, height_m]) + np.asarray(base, float)
         self.add(verts, faces, material)
 
     def blob(
-        self, centre: np.ndarray, radii_m: np.ndarray, roughness: float, material: Material, pass_prob: float,
+        self,
+        centre: np.ndarray,
+        radii_m: np.ndarray,
+        roughness: float,
+        material: Material,
+        pass_prob: float,
         subdivisions: int = 1,
     ) -> None:
         """An irregular ellipsoid (tree crown, bush): icosphere with radial noise per vertex."""
         verts, faces = _icosphere_template(subdivisions)
         scale = 1.0 + roughness * self.rng.uniform(-1.0, 1.0, size=(len(verts), 1))
-        self.add(verts * scale * np.asarray(radii_m) + np.asarray(centre, float), faces, material, pass_prob)
+        self.add(
+            verts * scale * np.asarray(radii_m) + np.asarray(centre, float),
+            faces,
+            material,
+            pass_prob,
+        )
 
     def build(self) -> MeshParts:
         return concatenate(self.parts)
 
 
-_BOX_CORNERS = np.array(
-    [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]],
-    dtype=np.float64,
-) / 2.0
+_BOX_CORNERS = (
+    np.array(
+        [
+            [-1, -1, -1],
+            [1, -1, -1],
+            [1, 1, -1],
+            [-1, 1, -1],
+            [-1, -1, 1],
+            [1, -1, 1],
+            [1, 1, 1],
+            [-1, 1, 1],
+        ],
+        dtype=np.float64,
+    )
+    / 2.0
+)
 _BOX_FACES = np.array(
-    [[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-     [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]],
+    [
+        [0, 2, 1],
+        [0, 3, 2],
+        [4, 5, 6],
+        [4, 6, 7],
+        [0, 1, 5],
+        [0, 5, 4],
+        [1, 2, 6],
+        [1, 6, 5],
+        [2, 3, 7],
+        [2, 7, 6],
+        [3, 0, 4],
+        [3, 4, 7],
+    ],
     dtype=np.int64,
 )
 
 
-def box_arrays(centre: np.ndarray, size: np.ndarray, yaw_rad: float) -> tuple[np.ndarray, np.ndarray]:
+def box_arrays(
+    centre: np.ndarray, size: np.ndarray, yaw_rad: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(8, 3) vertices and (12, 3) faces of a yawed box."""
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

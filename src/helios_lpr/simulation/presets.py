@@ -1,8 +1,12 @@
-"""Dataset presets: which places, how many sessions, how long the drives. Sizes are data, retune here.
+"""Dataset presets: which places, how many sessions, how long the drives. Sizes are data, retune
+here.
 
-`tiny`: seconds, for unit/CLI tests. `demo`: the CPU demo (train + evaluate several networks on 2 cores in
-about 15 minutes). `paper`: a scale like the paper's HeLiPR splits (tens of thousands of scans), for a GPU
-machine; its test places cover the three place types of Table I. Held-out seeds give new worlds of the
+`tiny`: seconds, for unit/CLI tests. `demo`: the CPU demo (train + evaluate several networks on 2
+cores in
+about 15 minutes). `paper`: a scale like the paper's HeLiPR splits (tens of thousands of scans), for
+a GPU
+machine; its test places cover the three place types of Table I. Held-out seeds give new worlds of
+the
 same kinds.
 """
 
@@ -28,7 +32,9 @@ class PlaceSpec:
         if not self.name.isalpha():
             raise ValueError(f"place name {self.name!r} must be letters only")
         if self.split not in ("train", "val", "test"):
-            raise ValueError(f"place {self.name}: split must be train, val or test, not {self.split!r}")
+            raise ValueError(
+                f"place {self.name}: split must be train, val or test, not {self.split!r}"
+            )
         if self.sessions < 1 or self.sessions > 99:
             raise ValueError(f"place {self.name}: sessions must be 1..99, got {self.sessions}")
 
@@ -40,6 +46,7 @@ class DatasetSpec:
     sensors: tuple[str, ...] = SENSORS
     keyframe_m: float = 5.0
     write_raw: bool = False
+    voxel_search: str = "bisect"  # to_benchmark's voxel-size search ("linear" = the toolbox's walk)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -54,8 +61,8 @@ PRESETS: dict[str, DatasetSpec] = {
     "tiny": DatasetSpec(
         "tiny",
         _places(
-            ("train", "Campus", "town", 2, 50.0, 130.0),
-            ("test", "Town", "town", 2, 50.0, 130.0),
+            ("train", "Campus", "town", 2, 48.0, 130.0),
+            ("test", "Town", "town", 2, 48.0, 130.0),
         ),
     ),
     "demo": DatasetSpec(
@@ -70,8 +77,17 @@ PRESETS: dict[str, DatasetSpec] = {
     "paper": DatasetSpec(
         "paper",
         _places(
-            *[("train", f"Train{chr(65 + i)}", ("town", "roundabout", "bridge")[i % 3], 4, 800.0, 600.0)
-              for i in range(16)],
+            *[
+                (
+                    "train",
+                    f"Train{chr(65 + i)}",
+                    ("town", "roundabout", "bridge")[i % 3],
+                    4,
+                    800.0,
+                    600.0,
+                )
+                for i in range(16)
+            ],
             ("val", "Valley", "town", 2, 800.0, 600.0),
             ("val", "Vista", "bridge", 2, 800.0, 600.0),
             ("test", "Town", "town", 3, 3000.0, 900.0),
@@ -86,5 +102,6 @@ def get_preset(name: str) -> DatasetSpec:
     try:
         return PRESETS[name]
     except KeyError:
-        raise ValueError(f"unknown simulation preset {name!r}; known: {', '.join(PRESETS)}") from None
-
+        raise ValueError(
+            f"unknown simulation preset {name!r}; known: {', '.join(PRESETS)}"
+        ) from None

@@ -1,4 +1,5 @@
-"""Preview pictures: per sensor one keyframe as bird's-eye view + range image, and a trajectory map."""
+"""Preview pictures: per sensor one keyframe as bird's-eye view + range image, and a trajectory
+map."""
 
 from __future__ import annotations
 
@@ -15,11 +16,17 @@ from helios_lpr.simulation.session import dynamic_scene, make_session
 
 
 def render_preview(
-    preset_or_spec: str | DatasetSpec, out_dir: str | Path, seed: int = 0, place: str | None = None,
-    sensors: tuple[str, ...] | None = None, dpi: int = 80,
+    preset_or_spec: str | DatasetSpec,
+    out_dir: str | Path,
+    seed: int = 0,
+    place: str | None = None,
+    sensors: tuple[str, ...] | None = None,
+    dpi: int = 80,
 ) -> list[Path]:
-    """Write `scan_<Sensor>.png` (BEV + range image of the middle keyframe of session 1) per sensor and
-    `trajectories.png` (road network and every session's keyframes) for one place; returns the paths."""
+    """Write `scan_<Sensor>.png` (BEV + range image of the middle keyframe of session 1) per sensor
+    and
+    `trajectories.png` (road network and every session's keyframes) for one place; returns the
+    paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -41,9 +48,20 @@ def render_preview(
     scenes = [session.scene] + ([dyn] if dyn is not None else [])
     for name in sensors or spec.sensors:
         sensor = get_sensor(name)
-        result = scan_full(scenes, sensor, route.poses[frame] @ mounting_pose(name), stream(seed, index, "sensor", 0, k, name))
+        result = scan_full(
+            scenes,
+            sensor,
+            route.poses[frame] @ mounting_pose(name),
+            stream(seed, index, "sensor", 0, k, name),
+        )
         path = out / f"scan_{name}.png"
-        _scan_figure(plt, result.points, f"{sensor.model}: {len(result.points):,} returns of {result.emitted:,}", path, dpi)
+        _scan_figure(
+            plt,
+            result.points,
+            f"{sensor.model}: {len(result.points):,} returns of {result.emitted:,}",
+            path,
+            dpi,
+        )
         paths.append(path)
     return paths
 
@@ -51,10 +69,19 @@ def render_preview(
 def _trajectory_map(plt, plan, path: Path, dpi: int) -> Path:
     fig, ax = plt.subplots(figsize=(6, 6))
     for e in plan.world.roads.edges:
-        ax.plot(e.polyline_m[:, 0], e.polyline_m[:, 1], color="0.8", lw=2 * e.half_width_m / 3, zorder=0)
-    for s, (route, keys) in enumerate(zip(plan.routes, plan.keyframes)):
+        ax.plot(
+            e.polyline_m[:, 0], e.polyline_m[:, 1], color="0.8", lw=2 * e.half_width_m / 3, zorder=0
+        )
+    for s, (route, keys) in enumerate(zip(plan.routes, plan.keyframes, strict=True)):
         xy = route.positions_m[keys, :2]
-        ax.plot(xy[:, 0], xy[:, 1], ".-", ms=3, lw=0.8, label=f"{plan.spec.name}{s + 1:02d} ({len(keys)} keyframes)")
+        ax.plot(
+            xy[:, 0],
+            xy[:, 1],
+            ".-",
+            ms=3,
+            lw=0.8,
+            label=f"{plan.spec.name}{s + 1:02d} ({len(keys)} keyframes)",
+        )
         ax.annotate("start", xy[0], fontsize=7)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
@@ -71,13 +98,30 @@ def _scan_figure(plt, points: np.ndarray, title: str, path: Path, dpi: int) -> P
     sph = cartesian_to_spherical(points[:, :3])  # (N, 3) range, azimuth, elevation
     fig, (bev, img) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1, 1.6]})
     near = sph[:, 0] < 60.0
-    bev.scatter(points[near, 0], points[near, 1], s=0.2, c=points[near, 2], cmap="viridis", vmin=-2, vmax=8, lw=0)
+    bev.scatter(
+        points[near, 0],
+        points[near, 1],
+        s=0.2,
+        c=points[near, 2],
+        cmap="viridis",
+        vmin=-2,
+        vmax=8,
+        lw=0,
+    )
     bev.set_aspect("equal")
     bev.set_xlim(-60, 60)
     bev.set_ylim(-60, 60)
     bev.set_title("bird's-eye (60 m, colour = z)", fontsize=9)
-    sc = img.scatter(np.rad2deg(sph[:, 1]), np.rad2deg(sph[:, 2]), s=0.2, c=np.log10(np.maximum(sph[:, 0], 1.0)),
-                     cmap="turbo", vmin=0, vmax=2.3, lw=0)
+    sc = img.scatter(
+        np.rad2deg(sph[:, 1]),
+        np.rad2deg(sph[:, 2]),
+        s=0.2,
+        c=np.log10(np.maximum(sph[:, 0], 1.0)),
+        cmap="turbo",
+        vmin=0,
+        vmax=2.3,
+        lw=0,
+    )
     img.invert_xaxis()
     img.set_xlabel("azimuth (deg)")
     img.set_ylabel("elevation (deg)")

@@ -1,11 +1,14 @@
 """Ray casting with Embree and the sensor return model.
 
-`Scene` wraps one Embree scene built once per session mesh (or per keyframe for the few dynamic objects).
-`scan()` turns a sensor's ray pattern at a pose into points: first hits (rays may pass through porous
+`Scene` wraps one Embree scene built once per session mesh (or per keyframe for the few dynamic
+objects).
+`scan()` turns a sensor's ray pattern at a pose into points: first hits (rays may pass through
+porous
 foliage/fences with the face's pass-through probability), then the return model:
 
 - range limits [min_range, max_range];
-- detection range grows with reflectivity and incidence: a return needs r <= ref_range sqrt(rho cos / 0.1)
+- detection range grows with reflectivity and incidence: a return needs r <= ref_range sqrt(rho cos
+/ 0.1)
   (so dark asphalt far away, water and grazing hits are lost);
 - grazing angles (cos < 0.03) never return; random dropout per sensor;
 - Gaussian range noise; intensity = rho (0.25 + 0.75 cos), log-normal speckle, clipped to [0, 1].
@@ -25,7 +28,8 @@ MAX_PASSES = 4
 
 
 class Scene:
-    """An Embree scene over a tagged triangle soup (built once; queries are batched numpy arrays)."""
+    """An Embree scene over a tagged triangle soup (built once; queries are batched numpy
+    arrays)."""
 
     def __init__(self, parts: MeshParts) -> None:
         import embreex.rtcore_scene as rtc
@@ -36,9 +40,9 @@ class Scene:
         self.parts = parts
         triangles = parts.triangles()  # (F, 3, 3) float32
         normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
-        self.unit_normals = (normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)).astype(
-            np.float32
-        )
+        self.unit_normals = (
+            normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        ).astype(np.float32)
         self.porous = bool((parts.pass_prob > 0).any())
         self._scene = rtc.EmbreeScene()
         TriangleMesh(self._scene, triangles)
@@ -46,10 +50,14 @@ class Scene:
     def __len__(self) -> int:
         return len(self.parts)
 
-    def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def first_hit(
+        self, origins: np.ndarray, directions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(M,) float32 distance (inf on a miss) and (M,) int face index (-1 on a miss)."""
         out = self._scene.run(
-            np.ascontiguousarray(origins, np.float32), np.ascontiguousarray(directions, np.float32), output=1
+            np.ascontiguousarray(origins, np.float32),
+            np.ascontiguousarray(directions, np.float32),
+            output=1,
         )
         prim = out["primID"]
         dist = np.where(prim >= 0, out["tfar"], np.float32(np.inf))
@@ -66,7 +74,9 @@ class Hits:
     cos_incidence: np.ndarray
 
 
-def cast(scenes: list[Scene], origins: np.ndarray, directions: np.ndarray, rng: np.random.Generator) -> Hits:
+def cast(
+    scenes: list[Scene], origins: np.ndarray, directions: np.ndarray, rng: np.random.Generator
+) -> Hits:
     """Nearest hit over several scenes, letting rays through porous faces (float32 throughout)."""
     origins = np.ascontiguousarray(origins, np.float32)
     directions = np.ascontiguousarray(directions, np.float32)
@@ -77,9 +87,11 @@ def cast(scenes: list[Scene], origins: np.ndarray, directions: np.ndarray, rng: 
     for k, scene in enumerate(scenes):
         d_hit, prim = scene.first_hit(origins, directions)
         travelled = d_hit
-        if scene.porous:  # re-cast the rays that went through foliage/fences from just behind the face
+        if (
+            scene.porous
+        ):  # re-cast the rays that went through foliage/fences from just behind the face
             active = np.flatnonzero(prim >= 0)
-            for it in range(MAX_PASSES - 1):
+            for _ in range(MAX_PASSES - 1):
                 p_pass = scene.parts.pass_prob[prim[active]]
                 through = active[rng.random(len(active)) < p_pass]
                 if len(through) == 0:
@@ -112,7 +124,8 @@ def cast(scenes: list[Scene], origins: np.ndarray, directions: np.ndarray, rng: 
 class ScanResult:
     """Returns of one frame in the sensor frame.
 
-    points: (N, 4) float32 x, y, z (m), intensity in [0, 1]; channel: (N,) beam/line; time_offset_s: (N,);
+    points: (N, 4) float32 x, y, z (m), intensity in [0, 1]; channel: (N,) beam/line; time_offset_s:
+    (N,);
     material: (N,) uint8 of the surface hit; emitted: rays in the frame.
     """
 
@@ -127,8 +140,13 @@ _PATTERNS: dict[str, RayPattern] = {}
 
 
 def rotate(vectors: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """(M, 3) vectors -> R v, by broadcasting (BLAS matmul on (M, 3) x (3, 3) is slow when cores are busy)."""
-    return vectors[:, 0:1] * rotation[:, 0] + vectors[:, 1:2] * rotation[:, 1] + vectors[:, 2:3] * rotation[:, 2]
+    """(M, 3) vectors -> R v, by broadcasting (BLAS matmul on (M, 3) x (3, 3) is slow when cores are
+    busy)."""
+    return (
+        vectors[:, 0:1] * rotation[:, 0]
+        + vectors[:, 1:2] * rotation[:, 1]
+        + vectors[:, 2:3] * rotation[:, 2]
+    )
 
 
 def sensor_pattern(sensor: SensorSpec, rng: np.random.Generator) -> RayPattern:
@@ -142,7 +160,9 @@ def sensor_pattern(sensor: SensorSpec, rng: np.random.Generator) -> RayPattern:
 
 def _as_float32(pattern: RayPattern) -> RayPattern:
     return RayPattern(
-        pattern.origins_m.astype(np.float32), pattern.directions.astype(np.float32), pattern.time_offset_s,
+        pattern.origins_m.astype(np.float32),
+        pattern.directions.astype(np.float32),
+        pattern.time_offset_s,
         pattern.channel,
     )
 
@@ -171,6 +191,10 @@ def scan_full(
     r_noisy = r[idx] + rng.normal(0.0, sensor.range_noise_m, len(idx))
     xyz = pattern.origins_m[idx] + pattern.directions[idx] * r_noisy[:, None]
     speckle = np.exp(0.15 * rng.standard_normal(len(idx)))
-    intensity = np.clip(hits.reflectivity[idx] * (0.25 + 0.75 * hits.cos_incidence[idx]) * speckle, 0.0, 1.0)
+    intensity = np.clip(
+        hits.reflectivity[idx] * (0.25 + 0.75 * hits.cos_incidence[idx]) * speckle, 0.0, 1.0
+    )
     points = np.concatenate([xyz, intensity[:, None]], axis=1).astype(np.float32)  # (N, 4)
-    return ScanResult(points, pattern.channel[idx], pattern.time_offset_s[idx], hits.material[idx], len(pattern))
+    return ScanResult(
+        points, pattern.channel[idx], pattern.time_offset_s[idx], hits.material[idx], len(pattern)
+    )

@@ -1,6 +1,7 @@
 """Terrain and road network of a simulated place.
 
-Roads are polylines between graph nodes (intersections, dead ends); each edge has a half width. Distances
+Roads are polylines between graph nodes (intersections, dead ends); each edge has a half width.
+Distances
 from many points to the network are computed in chunks with numpy (N points x S segments).
 """
 
@@ -13,7 +14,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Terrain:
-    """Gentle rolling ground: a sum of two long-wavelength waves and a tilt (amplitudes in metres)."""
+    """Gentle rolling ground: a sum of two long-wavelength waves and a tilt (amplitudes in
+    metres)."""
 
     amplitudes_m: tuple[float, float] = (1.5, 0.8)
     wavelengths_m: tuple[float, float] = (420.0, 230.0)
@@ -33,14 +35,18 @@ class Terrain:
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         z = self.tilt[0] * np.asarray(x, float) + self.tilt[1] * np.asarray(y, float)
-        for a, lam, d, ph in zip(self.amplitudes_m, self.wavelengths_m, self.directions_rad, self.phases_rad):
+        for a, lam, d, ph in zip(
+            self.amplitudes_m, self.wavelengths_m, self.directions_rad, self.phases_rad, strict=True
+        ):
             z = z + a * np.sin(2 * np.pi * (np.cos(d) * x + np.sin(d) * y) / lam + ph)
         return z
 
     def gradient(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         gx = np.full_like(np.asarray(x, float), self.tilt[0])
         gy = np.full_like(np.asarray(y, float), self.tilt[1])
-        for a, lam, d, ph in zip(self.amplitudes_m, self.wavelengths_m, self.directions_rad, self.phases_rad):
+        for a, lam, d, ph in zip(
+            self.amplitudes_m, self.wavelengths_m, self.directions_rad, self.phases_rad, strict=True
+        ):
             k = 2 * np.pi / lam
             c = a * k * np.cos(k * (np.cos(d) * x + np.sin(d) * y) + ph)
             gx = gx + c * np.cos(d)
@@ -65,8 +71,16 @@ class Edge:
 class RoadNetwork:
     nodes_m: np.ndarray  # (K, 2)
     edges: list[Edge] = field(default_factory=list)
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
-    def add(self, a: int, b: int, half_width_m: float, via: np.ndarray | None = None, bridge: bool = False) -> None:
+    def add(
+        self,
+        a: int,
+        b: int,
+        half_width_m: float,
+        via: np.ndarray | None = None,
+        bridge: bool = False,
+    ) -> None:
         points = [self.nodes_m[a]] + ([] if via is None else list(via)) + [self.nodes_m[b]]
         self.edges.append(Edge(a, b, np.asarray(points, float), half_width_m, bridge))
 
@@ -96,29 +110,43 @@ class RoadNetwork:
         """(N, 2) points -> (N,) distance to the nearest carriageway edge (negative on the road).
 
         Centrelines are sampled every `step_m` and queried with a k-d tree (error below step_m / 2);
-        the 4 nearest samples are checked so that a narrow street next to a wide one is measured right.
+        the 4 nearest samples are checked so that a narrow street next to a wide one is measured
+        right.
         """
-        from scipy.spatial import cKDTree
-
-        samples, widths = [], []
-        for e in self.edges:
-            pts = resample_polyline(e.polyline_m, step_m)
-            samples.append(pts)
-            widths.append(np.full(len(pts), e.half_width_m))
-        tree = cKDTree(np.concatenate(samples))
-        hw = np.concatenate(widths)
+        tree, hw = self._centreline_tree(step_m)
         k = min(4, len(hw))
         dist, idx = tree.query(np.asarray(points_m, float), k=k)
         dist, idx = dist.reshape(len(points_m), k), idx.reshape(len(points_m), k)
         return (dist - hw[idx]).min(axis=1)
+
+    def _centreline_tree(self, step_m: float):
+        """k-d tree over centreline samples + their half widths (cached: edges are fixed once
+        built)."""
+        from scipy.spatial import cKDTree
+
+        key = (step_m, len(self.edges))
+        if self._cache.get("key") != key:
+            samples, widths = [], []
+            for e in self.edges:
+                pts = resample_polyline(e.polyline_m, step_m)
+                samples.append(pts)
+                widths.append(np.full(len(pts), e.half_width_m))
+            self._cache = {
+                "key": key,
+                "tree": cKDTree(np.concatenate(samples)),
+                "hw": np.concatenate(widths),
+            }
+        return self._cache["tree"], self._cache["hw"]
 
     def bridge_clearance(self, points_m: np.ndarray) -> np.ndarray:
         """Like `clearance` but only against bridge edges (+inf when there are none)."""
         bridges = [e for e in self.edges if e.bridge]
         if not bridges:
             return np.full(len(points_m), np.inf)
-        sub = RoadNetwork(self.nodes_m, bridges)
-        return sub.clearance(points_m)
+        if self._cache.get("bridges_key") != len(self.edges):
+            self._cache["bridges"] = RoadNetwork(self.nodes_m, bridges)
+            self._cache["bridges_key"] = len(self.edges)
+        return self._cache["bridges"].clearance(points_m)
 
 
 def resample_polyline(polyline_m: np.ndarray, step_m: float) -> np.ndarray:
@@ -129,7 +157,9 @@ def resample_polyline(polyline_m: np.ndarray, step_m: float) -> np.ndarray:
         return polyline_m[:1].copy()
     stations = np.arange(0.0, s[-1], step_m)
     stations = np.append(stations, s[-1]) if s[-1] - stations[-1] > 1e-6 else stations
-    return np.stack([np.interp(stations, s, polyline_m[:, k]) for k in range(polyline_m.shape[1])], axis=1)
+    return np.stack(
+        [np.interp(stations, s, polyline_m[:, k]) for k in range(polyline_m.shape[1])], axis=1
+    )
 
 
 def arc(centre: np.ndarray, radius_m: float, a0: float, a1: float, n: int) -> np.ndarray:

@@ -1,8 +1,11 @@
 """Sessions of a place: the static world plus what changes between drives, and each drive's route.
 
-Changes between sessions: parked cars re-drawn per slot (most are moved), crowns regrown with a session
-foliage factor (size and porosity), a few trees cut, an occasional building removed or added. At scan time
-moving cars and pedestrians are placed around the vehicle (a per-keyframe dynamic scene). Motion during
+Changes between sessions: parked cars re-drawn per slot (most are moved), crowns regrown with a
+session
+foliage factor (size and porosity), a few trees cut, an occasional building removed or added. At
+scan time
+moving cars and pedestrians are placed around the vehicle (a per-keyframe dynamic scene). Motion
+during
 one 100 ms sweep is not modelled: every ray of a frame starts from the keyframe pose.
 """
 
@@ -36,33 +39,52 @@ class WorldSession:
 
 
 def make_session(world: World, index: int, rng: np.random.Generator) -> WorldSession:
-    """Static world + this session's parked cars, foliage and building changes, ready to ray cast."""
+    """Static world + this session's parked cars, foliage and building changes, ready to ray
+    cast."""
     mb = MeshBuilder(rng)
     occupied = rng.random(len(world.parking)) < rng.uniform(0.45, 0.75)
-    for (x, y, z, yaw), used in zip(world.parking, occupied):
+    for (x, y, z, yaw), used in zip(world.parking, occupied, strict=True):
         if used:
-            for v, f in car_arrays(np.array([x, y]) + rng.normal(0, 0.25, 2), z, yaw + rng.normal(0, 0.04), rng):
+            for v, f in car_arrays(
+                np.array([x, y]) + rng.normal(0, 0.25, 2), z, yaw + rng.normal(0, 0.04), rng
+            ):
                 mb.add(v, f, Material.CAR)
     leaf = rng.uniform(0.75, 1.1)  # season: crown size factor
     porosity = float(np.clip(0.55 - 0.35 * (leaf - 0.75) / 0.35 + rng.normal(0, 0.03), 0.15, 0.75))
     for x, y, z, trunk_h, crown_r, crown_h in world.trees:
         if rng.random() < 0.03:  # cut down / newly missing
             continue
-        mb.cylinder([x, y, z], 0.12 + 0.04 * crown_r, trunk_h + 0.5 * crown_h, Material.TRUNK, sections=6)
+        mb.cylinder(
+            [x, y, z], 0.12 + 0.04 * crown_r, trunk_h + 0.5 * crown_h, Material.TRUNK, sections=6
+        )
         r = crown_r * leaf * rng.uniform(0.9, 1.1)
         blobs = 1 + int(rng.integers(0, 3))
         for _ in range(blobs):
             off = rng.normal(0, 0.3 * r, 3) * np.array([1, 1, 0.5])
-            radii = np.array([r, r * rng.uniform(0.8, 1.2), 0.5 * crown_h * leaf]) / np.sqrt(blobs) ** 0.5
-            mb.blob([x + off[0], y + off[1], z + trunk_h + 0.5 * crown_h + off[2]], radii, 0.3,
-                    Material.VEGETATION, float(np.clip(porosity + rng.normal(0, 0.08), 0.05, 0.9)))
+            radii = (
+                np.array([r, r * rng.uniform(0.8, 1.2), 0.5 * crown_h * leaf])
+                / np.sqrt(blobs) ** 0.5
+            )
+            mb.blob(
+                [x + off[0], y + off[1], z + trunk_h + 0.5 * crown_h + off[2]],
+                radii,
+                0.3,
+                Material.VEGETATION,
+                float(np.clip(porosity + rng.normal(0, 0.08), 0.05, 0.9)),
+            )
     keep = rng.random(len(world.buildings)) >= 0.015  # occasional demolition
     added = [b for b in world.spare_buildings if rng.random() < 0.35]
-    parts = concatenate([world.static] + [b for b, k in zip(world.buildings, keep) if k] + added + [mb.build()])
+    parts = concatenate(
+        [world.static]
+        + [b for b, k in zip(world.buildings, keep, strict=True) if k]
+        + added
+        + [mb.build()]
+    )
     return WorldSession(world=world, index=index, scene=Scene(parts), parts=parts)
 
 
-# -------------------------------------------------------------------------------------------- routes
+# --------------------------------------------------------------------------------------------
+# routes
 @dataclass
 class Route:
     """A drive: node path over the road graph and the dense vehicle trajectory at 10 Hz.
@@ -78,13 +100,19 @@ class Route:
         return self.poses[:, :3, 3]
 
 
-def random_walk(roads: RoadNetwork, start: int, length_m: float, rng: np.random.Generator,
-                prefix: list[int] | None = None) -> list[int]:
-    """Node path of at least `length_m`: no U-turns except at dead ends, unvisited edges preferred."""
+def random_walk(
+    roads: RoadNetwork,
+    start: int,
+    length_m: float,
+    rng: np.random.Generator,
+    prefix: list[int] | None = None,
+) -> list[int]:
+    """Node path of at least `length_m`: no U-turns except at dead ends, unvisited edges
+    preferred."""
     path = list(prefix) if prefix else [start]
     used: set[int] = set()
     total = 0.0
-    for a, b in zip(path[:-1], path[1:]):
+    for a, b in zip(path[:-1], path[1:], strict=True):
         e = _edge_between(roads, a, b)
         used.add(e)
         total += roads.edges[e].length_m
@@ -109,9 +137,15 @@ def _edge_between(roads: RoadNetwork, a: int, b: int) -> int:
     raise ValueError(f"nodes {a} and {b} are not connected")
 
 
-def session_path(roads: RoadNetwork, index: int, length_m: float, rng: np.random.Generator,
-                 first: list[int] | None) -> list[int]:
-    """Session 0 walks freely; later sessions re-drive part of session 0 (odd: reversed) then diverge."""
+def session_path(
+    roads: RoadNetwork,
+    index: int,
+    length_m: float,
+    rng: np.random.Generator,
+    first: list[int] | None,
+) -> list[int]:
+    """Session 0 walks freely; later sessions re-drive part of session 0 (odd: reversed) then
+    diverge."""
     if first is None or len(first) < 3:
         return random_walk(roads, int(rng.integers(len(roads.nodes_m))), length_m, rng)
     n = len(first)
@@ -125,7 +159,7 @@ def session_path(roads: RoadNetwork, index: int, length_m: float, rng: np.random
 def route_centreline(roads: RoadNetwork, path: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """(P, 2) centreline of a node path (corners rounded) and (P,) half widths."""
     points, widths = [], []
-    for a, b in zip(path[:-1], path[1:]):
+    for a, b in zip(path[:-1], path[1:], strict=True):
         e = roads.edges[_edge_between(roads, a, b)]
         poly = e.polyline_m if e.a == a else e.polyline_m[::-1]
         poly = resample_polyline(poly, 1.0)
@@ -141,19 +175,30 @@ def route_centreline(roads: RoadNetwork, path: list[int]) -> tuple[np.ndarray, n
     return smooth, hw
 
 
-def make_route(world: World, path: list[int], rng: np.random.Generator, speed_m_s: float | None = None) -> Route:
-    """Dense 10 Hz vehicle poses along a node path in the right-hand lane, following the terrain."""
+def make_route(
+    world: World,
+    path: list[int],
+    rng: np.random.Generator,
+    speed_m_s: float | None = None,
+    max_length_m: float | None = None,
+) -> Route:
+    """Dense 10 Hz vehicle poses along a node path in the right-hand lane, following the terrain.
+
+    max_length_m cuts the drive short (the node path covers whole edges)."""
     centre, hw = route_centreline(world.roads, path)
     tangent = np.gradient(centre, axis=0)
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
     right = np.stack([tangent[:, 1], -tangent[:, 0]], 1)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
-    lane = np.minimum(LANE_WIDTH_M / 2, hw - 2.2) + rng.uniform(-0.35, 0.35)  # per-session lane position
+    lane = np.minimum(LANE_WIDTH_M / 2, hw - 2.2) + rng.uniform(
+        -0.35, 0.35
+    )  # per-session lane position
     drift = 0.25 * np.sin(2 * np.pi * s / rng.uniform(60, 140) + rng.uniform(0, 2 * np.pi))
     lateral = (lane + drift)[:, None] * right
     path_xy = centre + lateral
     speed = speed_m_s if speed_m_s is not None else rng.uniform(7.0, 10.0)
-    stations = np.arange(0.0, s[-1], speed * FRAME_DT_S)
+    end_m = s[-1] if max_length_m is None else min(s[-1], max_length_m)
+    stations = np.arange(0.0, end_m, speed * FRAME_DT_S)
     x = np.interp(stations, s, path_xy[:, 0])
     y = np.interp(stations, s, path_xy[:, 1])
     heading = np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))
@@ -161,9 +206,11 @@ def make_route(world: World, path: list[int], rng: np.random.Generator, speed_m_
     return Route(nodes=path, poses=poses)
 
 
-def vehicle_poses(world: World, x: np.ndarray, y: np.ndarray, heading: np.ndarray,
-                  rng: np.random.Generator) -> np.ndarray:
-    """(T, 4, 4) poses on the terrain: pitch and roll from its gradient, plus a little body motion."""
+def vehicle_poses(
+    world: World, x: np.ndarray, y: np.ndarray, heading: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """(T, 4, 4) poses on the terrain: pitch and roll from its gradient, plus a little body
+    motion."""
     z = world.terrain.height(x, y)
     gx, gy = world.terrain.gradient(x, y)
     ch, sh = np.cos(heading), np.sin(heading)
@@ -186,7 +233,8 @@ def vehicle_poses(world: World, x: np.ndarray, y: np.ndarray, heading: np.ndarra
     return poses
 
 
-# ------------------------------------------------------------------------------------ dynamic objects
+# ------------------------------------------------------------------------------------ dynamic
+# objects
 def dynamic_scene(world: World, route: Route, frame: int, rng: np.random.Generator) -> Scene | None:
     """Moving cars in both lanes and pedestrians on the sidewalks near the vehicle at one frame."""
     mb = MeshBuilder(rng)
@@ -215,6 +263,8 @@ def dynamic_scene(world: World, route: Route, frame: int, rng: np.random.Generat
             x, y, yaw = spots[i]
             xy = np.array([x, y]) + rng.normal(0, 0.6, 2)
             z = float(world.terrain.height(*xy)) + 0.15
-            mb.cylinder([xy[0], xy[1], z], 0.25, rng.uniform(1.55, 1.9), Material.PEDESTRIAN, sections=6)
+            mb.cylinder(
+                [xy[0], xy[1], z], 0.25, rng.uniform(1.55, 1.9), Material.PEDESTRIAN, sections=6
+            )
     parts = mb.build()
     return Scene(parts) if len(parts) else None

@@ -1,8 +1,10 @@
 """Procedural places (town grid, roundabout, bridge/riverside) as tagged triangle meshes.
 
 `build_world(kind, rng)` lays out a road network, then fills it like a city: curbs and sidewalks,
-buildings of varied footprint, height, setback and facade relief along the frontages, walls and fences on
-open lots, street trees, lamps, signs, parking slots, background blocks up to the edge of the world, and
+buildings of varied footprint, height, setback and facade relief along the frontages, walls and
+fences on
+open lots, street trees, lamps, signs, parking slots, background blocks up to the edge of the world,
+and
 gentle terrain. Buildings and trees stay separate so that sessions can change them.
 """
 
@@ -31,7 +33,8 @@ class World:
     static: ground, curbs, street furniture, walls, fences, bridge structures.
     buildings: one MeshParts per building (a session may remove one).
     spare_buildings: buildings on empty lots that a session may add.
-    trees: (T, 6) x, y, z_base, trunk height, crown radius, crown height (crowns regrown per session).
+    trees: (T, 6) x, y, z_base, trunk height, crown radius, crown height (crowns regrown per
+    session).
     parking: (P, 4) x, y, z, yaw of parking slots along the curbs.
     sidewalk_spots: (Q, 3) x, y, yaw where pedestrians may stand.
     """
@@ -55,13 +58,19 @@ class Occupancy:
     def __init__(self, extent_m: tuple[float, float, float, float], cell_m: float = 1.0) -> None:
         self.x0, self.x1, self.y0, self.y1 = extent_m
         self.cell = cell_m
-        self.grid = np.zeros((int((self.y1 - self.y0) / cell_m) + 1, int((self.x1 - self.x0) / cell_m) + 1), bool)
+        self.grid = np.zeros(
+            (int((self.y1 - self.y0) / cell_m) + 1, int((self.x1 - self.x0) / cell_m) + 1), bool
+        )
 
     def cell_centres(self) -> np.ndarray:
         ys, xs = np.mgrid[0 : self.grid.shape[0], 0 : self.grid.shape[1]]
-        return np.stack([self.x0 + (xs.ravel() + 0.5) * self.cell, self.y0 + (ys.ravel() + 0.5) * self.cell], 1)
+        return np.stack(
+            [self.x0 + (xs.ravel() + 0.5) * self.cell, self.y0 + (ys.ravel() + 0.5) * self.cell], 1
+        )
 
-    def _cells(self, centre: np.ndarray, length: float, width: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    def _cells(
+        self, centre: np.ndarray, length: float, width: float, yaw: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         half = 0.5 * np.hypot(length, width)
         ix0 = int(np.floor((centre[0] - half - self.x0) / self.cell))
         iy0 = int(np.floor((centre[1] - half - self.y0) / self.cell))
@@ -87,9 +96,11 @@ class Occupancy:
         self.grid[ys[ok], xs[ok]] = True
 
 
-# ----------------------------------------------------------------------------------------------- layouts
+# -----------------------------------------------------------------------------------------------
+# layouts
 def town_layout(rng: np.random.Generator, size_m: float) -> tuple[RoadNetwork, dict]:
-    """A jittered grid of blocks 55-85 m wide; a few links are missing so blocks are not all alike."""
+    """A jittered grid of blocks 55-85 m wide; a few links are missing so blocks are not all
+    alike."""
     spacing = rng.uniform(58.0, 80.0)
     n = max(2, int(round(size_m / spacing)) + 1)
     xs = np.cumsum(np.concatenate([[0.0], rng.uniform(0.8, 1.2, n - 1) * spacing]))
@@ -115,7 +126,11 @@ def roundabout_layout(rng: np.random.Generator, size_m: float) -> tuple[RoadNetw
     arms = int(rng.integers(4, 6))
     radius = rng.uniform(20.0, 28.0)
     outer = max(0.45 * size_m, radius + 45.0)
-    angles = np.sort(np.arange(arms) * 2 * np.pi / arms + rng.uniform(-0.25, 0.25, arms) + rng.uniform(0, 2 * np.pi))
+    angles = np.sort(
+        np.arange(arms) * 2 * np.pi / arms
+        + rng.uniform(-0.25, 0.25, arms)
+        + rng.uniform(0, 2 * np.pi)
+    )
     ring = radius * np.stack([np.cos(angles), np.sin(angles)], 1)
     far_r = outer * rng.uniform(0.9, 1.1, arms)
     far = far_r[:, None] * np.stack([np.cos(angles), np.sin(angles)], 1)
@@ -126,18 +141,28 @@ def roundabout_layout(rng: np.random.Generator, size_m: float) -> tuple[RoadNetw
         net.add(k, arms + k, rng.choice([5.5, 6.5]))
         r_mid = 0.5 * (far_r[k] + far_r[(k + 1) % arms])
         net.add(arms + k, arms + (k + 1) % arms, 5.0, via=arc(np.zeros(2), r_mid, a0, a1, 5))
-    return net, {"floors": (2, 9), "frontage_fill": 0.75, "tree_prob": 0.45, "island_m": radius - 5.0}
+    return net, {
+        "floors": (2, 9),
+        "frontage_fill": 0.75,
+        "tree_prob": 0.45,
+        "island_m": radius - 5.0,
+    }
 
 
 def bridge_layout(rng: np.random.Generator, size_m: float) -> tuple[RoadNetwork, dict]:
-    """A river along x, riverside roads on both banks, one or two bridges and side streets to the north."""
+    """A river along x, riverside roads on both banks, one or two bridges and side streets to the
+    north."""
     half = size_m / 2
     river_half = rng.uniform(18.0, 28.0)
     bank = river_half + 12.0
     xs = np.sort(rng.uniform(-half * 0.9, half * 0.9, 4))
     bridge_x = [xs[1], xs[2]] if size_m > 250 else [0.5 * (xs[1] + xs[2])]
     north_x = np.unique(np.concatenate([[-half, half], bridge_x, [xs[0], xs[3]]]))
-    nodes = [(x, bank) for x in north_x] + [(x, -bank) for x in bridge_x] + [(-half, -bank), (half, -bank)]
+    nodes = (
+        [(x, bank) for x in north_x]
+        + [(x, -bank) for x in bridge_x]
+        + [(-half, -bank), (half, -bank)]
+    )
     nodes += [(x + rng.normal(0, 3), bank + rng.uniform(60.0, 90.0)) for x in north_x[1:-1]]
     net = RoadNetwork(np.asarray(nodes, float))
     m = len(north_x)
@@ -145,21 +170,27 @@ def bridge_layout(rng: np.random.Generator, size_m: float) -> tuple[RoadNetwork,
         net.add(k, k + 1, 6.5)  # riverside road, north bank
     south = [m + j for j in range(len(bridge_x))] + [m + len(bridge_x), m + len(bridge_x) + 1]
     south_sorted = sorted(south, key=lambda i: net.nodes_m[i, 0])
-    for i, j in zip(south_sorted[:-1], south_sorted[1:]):
+    for i, j in zip(south_sorted[:-1], south_sorted[1:], strict=True):
         net.add(i, j, 5.5)
     for j, x in enumerate(bridge_x):
         k = int(np.argmin(np.abs(north_x - x)))
         net.add(k, m + j, 6.0, bridge=True)
     for q, k in enumerate(range(1, m - 1)):
         net.add(k, m + len(bridge_x) + 2 + q, 4.5)
-    style = {"floors": (2, 6), "frontage_fill": 0.7, "tree_prob": 0.55, "river": (-river_half, river_half)}
+    style = {
+        "floors": (2, 6),
+        "frontage_fill": 0.7,
+        "tree_prob": 0.55,
+        "river": (-river_half, river_half),
+    }
     return net, style
 
 
 LAYOUTS = {"town": town_layout, "roundabout": roundabout_layout, "bridge": bridge_layout}
 
 
-# ------------------------------------------------------------------------------------------ population
+# ------------------------------------------------------------------------------------------
+# population
 def build_world(kind: str, rng: np.random.Generator, size_m: float = 260.0) -> World:
     """A seeded place of type `kind` ('town', 'roundabout', 'bridge') about `size_m` across."""
     if kind not in LAYOUTS:
@@ -196,7 +227,22 @@ def build_world(kind: str, rng: np.random.Generator, size_m: float = 260.0) -> W
     spots: list[tuple[float, ...]] = []
     for edge in roads.edges:
         for side in (-1.0, 1.0):
-            _frontage(rng, roads, edge, side, terrain, occ, style, static, buildings, spare, trees, parking, spots, river)
+            _frontage(
+                rng,
+                roads,
+                edge,
+                side,
+                terrain,
+                occ,
+                style,
+                static,
+                buildings,
+                spare,
+                trees,
+                parking,
+                spots,
+                river,
+            )
     _background(rng, roads, terrain, occ, style, extent, buildings, trees)
     return World(
         kind=kind,
@@ -214,7 +260,8 @@ def build_world(kind: str, rng: np.random.Generator, size_m: float = 260.0) -> W
 
 
 def _ground(mb: MeshBuilder, roads: RoadNetwork, terrain: Terrain, extent, river) -> None:
-    """Terrain grid (2 m cells) over the populated area; asphalt/pavement/grass/water by position."""
+    """Terrain grid (2 m cells) over the populated area; asphalt/pavement/grass/water by
+    position."""
     x0, x1, y0, y1 = extent
     xs = np.arange(x0, x1 + GROUND_CELL_M, GROUND_CELL_M)
     ys = np.arange(y0, y1 + GROUND_CELL_M, GROUND_CELL_M)
@@ -232,7 +279,11 @@ def _ground(mb: MeshBuilder, roads: RoadNetwork, terrain: Terrain, extent, river
     quads = np.stack([v00, v00 + 1, v00 + nx + 1, v00 + nx], 1)  # (Q, 4)
     cell_xy = verts[quads, :2].mean(1)
     clear = roads.clearance(cell_xy)
-    material = np.where(clear < 0, Material.ASPHALT, np.where(clear < SIDEWALK_M + 2.0, Material.PAVEMENT, Material.GRASS))
+    material = np.where(
+        clear < 0,
+        Material.ASPHALT,
+        np.where(clear < SIDEWALK_M + 2.0, Material.PAVEMENT, Material.GRASS),
+    )
     if river is not None:
         low = verts[quads, 2].min(1) < terrain.height(cell_xy[:, 0], cell_xy[:, 1]) - 1.0
         material = np.where(low, Material.WATER, material)
@@ -242,8 +293,12 @@ def _ground(mb: MeshBuilder, roads: RoadNetwork, terrain: Terrain, extent, river
         mb.add(verts, faces, Material(int(mat)))
     # Skirt: four big flat quads around the populated area, at its mean height.
     zm = float(z.mean())
-    big = [(x0 - SKIRT_M, x0, y0 - SKIRT_M, y1 + SKIRT_M), (x1, x1 + SKIRT_M, y0 - SKIRT_M, y1 + SKIRT_M),
-           (x0, x1, y0 - SKIRT_M, y0), (x0, x1, y1, y1 + SKIRT_M)]
+    big = [
+        (x0 - SKIRT_M, x0, y0 - SKIRT_M, y1 + SKIRT_M),
+        (x1, x1 + SKIRT_M, y0 - SKIRT_M, y1 + SKIRT_M),
+        (x0, x1, y0 - SKIRT_M, y0),
+        (x0, x1, y1, y1 + SKIRT_M),
+    ]
     for a0, a1, b0, b1 in big:
         v = np.array([[a0, b0, zm], [a1, b0, zm], [a1, b1, zm], [a0, b1, zm]])
         mb.add(v, np.array([[0, 1, 2], [0, 2, 3]]), Material.GRASS)
@@ -251,7 +306,7 @@ def _ground(mb: MeshBuilder, roads: RoadNetwork, terrain: Terrain, extent, river
 
 def _edge_pieces(polyline: np.ndarray, max_len_m: float = 8.0):
     """Yield (start, direction, length) pieces of at most `max_len_m` along a polyline."""
-    for p, q in zip(polyline[:-1], polyline[1:]):
+    for p, q in zip(polyline[:-1], polyline[1:], strict=True):
         seg = q - p
         length = float(np.linalg.norm(seg))
         if length < 1e-6:
@@ -287,11 +342,20 @@ def _curbs(mb: MeshBuilder, roads: RoadNetwork, terrain: Terrain, river) -> None
                 if river is not None and river[0] - 2 < c[1] < river[1] + 2:
                     if e.bridge:  # parapet instead of a sidewalk on the bridge
                         zc = terrain.height(c[0], c[1])
-                        mb.box([c[0], c[1], zc + 0.55], [hi - lo, 0.4, 1.1], np.arctan2(d[1], d[0]), Material.CONCRETE)
+                        mb.box(
+                            [c[0], c[1], zc + 0.55],
+                            [hi - lo, 0.4, 1.1],
+                            np.arctan2(d[1], d[0]),
+                            Material.CONCRETE,
+                        )
                     continue
                 zc = float(terrain.height(c[0], c[1]))
-                mb.box([c[0], c[1], zc + CURB_HEIGHT_M / 2], [hi - lo, SIDEWALK_M, CURB_HEIGHT_M],
-                       np.arctan2(d[1], d[0]), Material.PAVEMENT)
+                mb.box(
+                    [c[0], c[1], zc + CURB_HEIGHT_M / 2],
+                    [hi - lo, SIDEWALK_M, CURB_HEIGHT_M],
+                    np.arctan2(d[1], d[0]),
+                    Material.PAVEMENT,
+                )
 
 
 def _island(mb: MeshBuilder, rng: np.random.Generator, terrain: Terrain, radius_m: float) -> None:
@@ -300,7 +364,9 @@ def _island(mb: MeshBuilder, rng: np.random.Generator, terrain: Terrain, radius_
     mb.cylinder([0.0, 0.0, z0], radius_m, 0.3, Material.CONCRETE, sections=32)
     for a in np.linspace(0, 2 * np.pi, 14, endpoint=False) + rng.uniform(0, 0.4):
         r = radius_m * rng.uniform(0.6, 0.9)
-        mb.blob([r * np.cos(a), r * np.sin(a), z0 + 0.9], [1.5, 1.5, 0.8], 0.3, Material.VEGETATION, 0.3)
+        mb.blob(
+            [r * np.cos(a), r * np.sin(a), z0 + 0.9], [1.5, 1.5, 0.8], 0.3, Material.VEGETATION, 0.3
+        )
     kind = rng.integers(3)
     if kind == 0:
         mb.box([0.0, 0.0, z0 + 4.0], [2.0, 2.0, 8.0], rng.uniform(0, np.pi), Material.CONCRETE)
@@ -310,7 +376,9 @@ def _island(mb: MeshBuilder, rng: np.random.Generator, terrain: Terrain, radius_
         mb.blob([0.0, 0.0, z0 + 2.5], [3.0, 3.0, 2.5], 0.1, Material.CONCRETE, 0.0)
 
 
-def _bridges(mb: MeshBuilder, rng: np.random.Generator, roads: RoadNetwork, terrain: Terrain, river) -> None:
+def _bridges(
+    mb: MeshBuilder, rng: np.random.Generator, roads: RoadNetwork, terrain: Terrain, river
+) -> None:
     """Deck underside, piers in the water and embankment walls along both banks."""
     for e in roads.edges:
         if not e.bridge:
@@ -321,10 +389,20 @@ def _bridges(mb: MeshBuilder, rng: np.random.Generator, roads: RoadNetwork, terr
         centre = 0.5 * (p + q)
         z = float(terrain.height(centre[0], centre[1]))
         span = river[1] - river[0] + 8.0
-        mb.box([centre[0], centre[1], z - 0.7], [span, 2 * e.half_width_m + 1.0, 1.2], yaw, Material.CONCRETE)
+        mb.box(
+            [centre[0], centre[1], z - 0.7],
+            [span, 2 * e.half_width_m + 1.0, 1.2],
+            yaw,
+            Material.CONCRETE,
+        )
         for t in np.linspace(-0.3, 0.3, 3):
             pc = centre + d * t * span
-            mb.box([pc[0], pc[1], z - RIVER_DEPTH_M / 2 - 0.7], [1.5, 2 * e.half_width_m, RIVER_DEPTH_M], yaw, Material.CONCRETE)
+            mb.box(
+                [pc[0], pc[1], z - RIVER_DEPTH_M / 2 - 0.7],
+                [1.5, 2 * e.half_width_m, RIVER_DEPTH_M],
+                yaw,
+                Material.CONCRETE,
+            )
     x0, x1 = roads.nodes_m[:, 0].min() - 70, roads.nodes_m[:, 0].max() + 70
     for y in river:
         for x in np.arange(x0, x1, 10.0):
@@ -332,18 +410,39 @@ def _bridges(mb: MeshBuilder, rng: np.random.Generator, roads: RoadNetwork, terr
             if roads.bridge_clearance(c[None])[0] < 2.0:
                 continue
             z = float(terrain.height(c[0], c[1]))
-            mb.box([c[0], c[1], z - RIVER_DEPTH_M / 2 + 0.4], [10.0, 0.6, RIVER_DEPTH_M + 0.8], 0.0, Material.WALL)
+            mb.box(
+                [c[0], c[1], z - RIVER_DEPTH_M / 2 + 0.4],
+                [10.0, 0.6, RIVER_DEPTH_M + 0.8],
+                0.0,
+                Material.WALL,
+            )
             if rng.random() < 0.6:  # railing on the embankment
                 mb.box([c[0], c[1], z + 0.9], [10.0, 0.1, 0.15], 0.0, Material.POLE)
 
 
-def _frontage(rng, roads, edge, side, terrain, occ, style, static, buildings, spare, trees, parking, spots, river):
-    """Walk one side of an edge: street furniture on the sidewalk, parking by the kerb, lots behind."""
+def _frontage(
+    rng,
+    roads,
+    edge,
+    side,
+    terrain,
+    occ,
+    style,
+    static,
+    buildings,
+    spare,
+    trees,
+    parking,
+    spots,
+    river,
+):
+    """Walk one side of an edge: street furniture on the sidewalk, parking by the kerb, lots
+    behind."""
     total = edge.length_m
     clip_a, clip_b = _end_clip(roads, edge.a), _end_clip(roads, edge.b)
     hw = edge.half_width_m
     s_acc = 0.0
-    for p, q in zip(edge.polyline_m[:-1], edge.polyline_m[1:]):
+    for p, q in zip(edge.polyline_m[:-1], edge.polyline_m[1:], strict=True):
         seg_len = float(np.linalg.norm(q - p))
         if seg_len < 1e-6:
             continue
@@ -355,7 +454,7 @@ def _frontage(rng, roads, edge, side, terrain, occ, style, static, buildings, sp
         if hi - lo < 4.0:
             continue
 
-        def at(s: float, offset: float) -> np.ndarray:
+        def at(s: float, offset: float, p=p, d=d, n=n) -> np.ndarray:
             return p + d * s + n * offset
 
         def over_river(xy: np.ndarray) -> bool:
@@ -375,8 +474,16 @@ def _frontage(rng, roads, edge, side, terrain, occ, style, static, buildings, sp
         while s < hi - 1.0:
             xy = at(s, hw + SIDEWALK_M - 0.9)
             if rng.random() < style["tree_prob"] and not over_river(xy):
-                trees.append((xy[0], xy[1], float(terrain.height(*xy)) + CURB_HEIGHT_M, rng.uniform(2.0, 3.5),
-                              rng.uniform(1.8, 3.8), rng.uniform(2.5, 5.0)))
+                trees.append(
+                    (
+                        xy[0],
+                        xy[1],
+                        float(terrain.height(*xy)) + CURB_HEIGHT_M,
+                        rng.uniform(2.0, 3.5),
+                        rng.uniform(1.8, 3.8),
+                        rng.uniform(2.5, 5.0),
+                    )
+                )
             elif rng.random() < 0.06 and not over_river(xy):
                 z = float(terrain.height(*xy)) + CURB_HEIGHT_M
                 static.cylinder([xy[0], xy[1], z], 0.05, 2.6, Material.POLE, sections=6)
@@ -390,7 +497,14 @@ def _frontage(rng, roads, edge, side, terrain, occ, style, static, buildings, sp
             while s < hi - 3.0:
                 xy = at(s, hw - 1.1)
                 if not over_river(xy):
-                    parking.append((xy[0], xy[1], float(terrain.height(*xy)), yaw + (np.pi if rng.random() < 0.1 else 0.0)))
+                    parking.append(
+                        (
+                            xy[0],
+                            xy[1],
+                            float(terrain.height(*xy)),
+                            yaw + (np.pi if rng.random() < 0.1 else 0.0),
+                        )
+                    )
                 s += rng.uniform(5.6, 7.0)
         # Lots behind the sidewalk: buildings, or an open lot with a wall/fence and a hedge.
         s = lo
@@ -403,10 +517,22 @@ def _frontage(rng, roads, edge, side, terrain, occ, style, static, buildings, sp
                 occ.reserve(centre, width + 1.0, depth + 1.0, yaw)
                 z = float(terrain.height(*centre))
                 if rng.random() < style["frontage_fill"]:
-                    parts = building_mesh(rng, centre, width - 0.8, depth, yaw, z, style["floors"], n)
+                    parts = building_mesh(
+                        rng, centre, width - 0.8, depth, yaw, z, style["floors"], n
+                    )
                     (spare if rng.random() < 0.04 else buildings).append(parts)
                 else:
-                    _open_lot(static, rng, at(s + width / 2, hw + SIDEWALK_M + 0.3), width, yaw, terrain, trees, centre, depth)
+                    _open_lot(
+                        static,
+                        rng,
+                        at(s + width / 2, hw + SIDEWALK_M + 0.3),
+                        width,
+                        yaw,
+                        terrain,
+                        trees,
+                        centre,
+                        depth,
+                    )
             s += width + rng.choice([0.0, 0.0, 1.0, 3.0])
 
 
@@ -416,22 +542,50 @@ def _open_lot(mb: MeshBuilder, rng, front_xy, width, yaw, terrain, trees, centre
     if kind == 0:
         mb.box([front_xy[0], front_xy[1], z + 0.8], [width, 0.3, 1.6], yaw, Material.WALL)
     elif kind == 1:
-        mb.box([front_xy[0], front_xy[1], z + 0.9], [width, 0.08, 1.8], yaw, Material.FENCE, pass_prob=0.55)
+        mb.box(
+            [front_xy[0], front_xy[1], z + 0.9],
+            [width, 0.08, 1.8],
+            yaw,
+            Material.FENCE,
+            pass_prob=0.55,
+        )
     else:
-        mb.blob([front_xy[0], front_xy[1], z + 0.8], [width / 2, 0.8, 0.9], 0.25, Material.VEGETATION, 0.35)
+        mb.blob(
+            [front_xy[0], front_xy[1], z + 0.8],
+            [width / 2, 0.8, 0.9],
+            0.25,
+            Material.VEGETATION,
+            0.35,
+        )
     for _ in range(int(rng.integers(0, 3))):
         xy = centre + rng.uniform(-0.3, 0.3, 2) * np.array([width, depth])
-        trees.append((xy[0], xy[1], float(terrain.height(*xy)), rng.uniform(2.0, 4.0), rng.uniform(2.5, 5.0),
-                      rng.uniform(3.0, 6.0)))
+        trees.append(
+            (
+                xy[0],
+                xy[1],
+                float(terrain.height(*xy)),
+                rng.uniform(2.0, 4.0),
+                rng.uniform(2.5, 5.0),
+                rng.uniform(3.0, 6.0),
+            )
+        )
 
 
 def building_mesh(
-    rng: np.random.Generator, centre: np.ndarray, width_m: float, depth_m: float, yaw: float, z0: float,
-    floors: tuple[int, int], street_normal: np.ndarray,
+    rng: np.random.Generator,
+    centre: np.ndarray,
+    width_m: float,
+    depth_m: float,
+    yaw: float,
+    z0: float,
+    floors: tuple[int, int],
+    street_normal: np.ndarray,
 ) -> MeshParts:
-    """One building: main volume (+ L wing or set-back upper storeys), facade relief and roof clutter.
+    """One building: main volume (+ L wing or set-back upper storeys), facade relief and roof
+    clutter.
 
-    Relief on the street side: balconies on some storeys, an arcade of columns with a recessed ground
+    Relief on the street side: balconies on some storeys, an arcade of columns with a recessed
+    ground
     floor, or vertical pilasters; glass bands with low reflectivity.
     """
     mb = MeshBuilder(rng)
@@ -441,16 +595,25 @@ def building_mesh(
     c, s = np.cos(yaw), np.sin(yaw)
     along, inward = np.array([c, s]), -np.asarray(street_normal, float)
 
-    def xy(u: float, v: float) -> np.ndarray:  # u along the street, v away from it, from the lot centre
+    def xy(
+        u: float, v: float
+    ) -> np.ndarray:  # u along the street, v away from it, from the lot centre
         return centre + along * u + inward * v
 
     style = rng.integers(4)
     front = -depth_m / 2  # v of the street facade
     if style == 1 and n_floors >= 3:  # arcade: recessed ground floor behind columns
         g = xy(0.0, 1.5)
-        mb.box([g[0], g[1], z0 + storey / 2], [width_m, depth_m - 3.0, storey], yaw, Material.BUILDING)
+        mb.box(
+            [g[0], g[1], z0 + storey / 2], [width_m, depth_m - 3.0, storey], yaw, Material.BUILDING
+        )
         u = xy(0.0, 0.0)
-        mb.box([u[0], u[1], z0 + storey + (height - storey) / 2], [width_m, depth_m, height - storey], yaw, Material.BUILDING)
+        mb.box(
+            [u[0], u[1], z0 + storey + (height - storey) / 2],
+            [width_m, depth_m, height - storey],
+            yaw,
+            Material.BUILDING,
+        )
         for k in np.arange(-width_m / 2 + 1.0, width_m / 2, 3.5):
             col = xy(k, front + 0.3)
             mb.box([col[0], col[1], z0 + storey / 2], [0.5, 0.5, storey], yaw, Material.CONCRETE)
@@ -460,7 +623,12 @@ def building_mesh(
     if style == 2 and n_floors >= 4:  # set-back top storeys
         top = rng.integers(1, 3)
         t = xy(0.0, 1.5)
-        mb.box([t[0], t[1], z0 + height + top * storey / 2], [width_m * 0.8, depth_m - 3.0, top * storey], yaw, Material.BUILDING)
+        mb.box(
+            [t[0], t[1], z0 + height + top * storey / 2],
+            [width_m * 0.8, depth_m - 3.0, top * storey],
+            yaw,
+            Material.BUILDING,
+        )
     if rng.random() < 0.3:  # L-shaped wing towards the back
         wing_w = width_m * rng.uniform(0.3, 0.5)
         sign = rng.choice([-1.0, 1.0])
@@ -473,7 +641,9 @@ def building_mesh(
                 if rng.random() < 0.7:
                     u = -width_m / 2 + (k + 0.5) * width_m / per_row
                     b = xy(u, front - 0.6)
-                    mb.box([b[0], b[1], z0 + f * storey + 0.5], [2.4, 1.2, 1.0], yaw, Material.CONCRETE)
+                    mb.box(
+                        [b[0], b[1], z0 + f * storey + 0.5], [2.4, 1.2, 1.0], yaw, Material.CONCRETE
+                    )
     elif style == 3:  # pilasters
         for u in np.linspace(-width_m / 2 + 0.4, width_m / 2 - 0.4, max(2, int(width_m // 5))):
             pl = xy(u, front - 0.25)
@@ -481,14 +651,26 @@ def building_mesh(
     for f in range(n_floors):  # glass bands just proud of the facade
         if rng.random() < 0.6:
             g = xy(0.0, front - 0.05)
-            mb.box([g[0], g[1], z0 + (f + 0.55) * storey], [width_m * 0.8, 0.1, storey * 0.45], yaw, Material.GLASS)
+            mb.box(
+                [g[0], g[1], z0 + (f + 0.55) * storey],
+                [width_m * 0.8, 0.1, storey * 0.45],
+                yaw,
+                Material.GLASS,
+            )
     for _ in range(int(rng.integers(0, 3))):  # roof boxes: stairwells, plant rooms
         r = xy(rng.uniform(-0.3, 0.3) * width_m, rng.uniform(-0.2, 0.3) * depth_m)
-        mb.box([r[0], r[1], z0 + height + 1.2], [rng.uniform(2, 5), rng.uniform(2, 5), 2.4], yaw, Material.BUILDING)
+        mb.box(
+            [r[0], r[1], z0 + height + 1.2],
+            [rng.uniform(2, 5), rng.uniform(2, 5), 2.4],
+            yaw,
+            Material.BUILDING,
+        )
     return mb.build()
 
 
-def _background(rng, roads, terrain, occ, style, extent, buildings, trees, tries: int = 400) -> None:
+def _background(
+    rng, roads, terrain, occ, style, extent, buildings, trees, tries: int = 400
+) -> None:
     """Fill block interiors and the outskirts: buildings where there is room, else trees."""
     x0, x1, y0, y1 = extent
     starts, ends, _ = roads.segments()
@@ -501,17 +683,35 @@ def _background(rng, roads, terrain, occ, style, extent, buildings, trees, tries
         if occ.free(centre, w + 2, d + 2, yaw):
             occ.reserve(centre, w + 2, d + 2, yaw)
             normal = np.array([-np.sin(yaw), np.cos(yaw)])
-            buildings.append(building_mesh(rng, centre, w, d, yaw, float(terrain.height(*centre)), style["floors"], normal))
+            buildings.append(
+                building_mesh(
+                    rng, centre, w, d, yaw, float(terrain.height(*centre)), style["floors"], normal
+                )
+            )
         elif occ.free(centre, 3, 3, 0.0) and rng.random() < 0.5:
             occ.reserve(centre, 3, 3, 0.0)
-            trees.append((centre[0], centre[1], float(terrain.height(*centre)), rng.uniform(2.0, 4.0),
-                          rng.uniform(2.5, 5.0), rng.uniform(3.0, 6.0)))
+            trees.append(
+                (
+                    centre[0],
+                    centre[1],
+                    float(terrain.height(*centre)),
+                    rng.uniform(2.0, 4.0),
+                    rng.uniform(2.5, 5.0),
+                    rng.uniform(3.0, 6.0),
+                )
+            )
 
 
-def car_arrays(centre_xy: np.ndarray, z: float, yaw: float, rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+def car_arrays(
+    centre_xy: np.ndarray, z: float, yaw: float, rng: np.random.Generator
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Body + cabin boxes of a car, van or SUV."""
     kind = rng.choice(3, p=[0.6, 0.25, 0.15])
-    length, width, body_h, cab_h = [(4.4, 1.8, 0.8, 0.55), (4.8, 1.9, 1.0, 0.7), (5.3, 2.0, 1.9, 0.0)][kind]
+    length, width, body_h, cab_h = [
+        (4.4, 1.8, 0.8, 0.55),
+        (4.8, 1.9, 1.0, 0.7),
+        (5.3, 2.0, 1.9, 0.0),
+    ][kind]
     length *= rng.uniform(0.92, 1.08)
     c = np.array([centre_xy[0], centre_xy[1], z + 0.3 + body_h / 2])
     out = [box_arrays(c, np.array([length, width, body_h]), yaw)]

@@ -82,6 +82,7 @@ def cache_tuples(split_root: str | Path, config: Any, progress: bool = True) -> 
                 root,
                 m.positive_distance_m,
                 m.negative_distance_m,
+                band_overlap=m.distance_band_overlap,
                 positive_overlap=m.positive_overlap,
                 negative_overlap=m.negative_overlap,
             )

@@ -1,12 +1,13 @@
 """torchrun / DistributedDataParallel glue: gloo on CPU, nccl on CUDA.
 
-Launch: `torchrun --nproc_per_node=2 -m helios_lpr.cli train --data ROOT --out RUN`. Each rank
+Launch: `torchrun --no-python --nproc_per_node=2 helios train --data ROOT --out RUN`. Each rank
 embeds and re-forwards its share of every global batch; the multistage step gathers the embeddings
 so the loss sees the whole batch (see multistage.py).
 """
 
 from __future__ import annotations
 
+import inspect
 import os
 from dataclasses import dataclass
 
@@ -70,9 +71,25 @@ def share(indices: list[int], info: DistInfo) -> list[int]:
 
 
 def wrap(model: nn.Module, device: torch.device, info: DistInfo) -> nn.Module:
-    """DDP wrapper when distributed. BN buffers are not broadcast: ranks see the same chunks' stats
-    only in the equal-share case, and rank 0's buffers are the ones saved."""
+    """DDP wrapper when distributed. Buffers are not synchronised in forward (each rank's BN sees
+    its own chunks); `average_buffers` makes them equal after every step."""
     if not info.enabled:
         return model
     ids = [device.index] if device.type == "cuda" else None
-    return nn.parallel.DistributedDataParallel(model, device_ids=ids, broadcast_buffers=False)
+    params = inspect.signature(nn.parallel.DistributedDataParallel).parameters
+    no_buffer_sync = (
+        {"forward_sync_buffers": False}
+        if "forward_sync_buffers" in params
+        else {"broadcast_buffers": False}
+    )
+    return nn.parallel.DistributedDataParallel(model, device_ids=ids, **no_buffer_sync)
+
+
+def average_buffers(model: nn.Module, info: DistInfo) -> None:
+    """Mean of every floating-point buffer (BN running statistics) over the ranks."""
+    if not info.enabled:
+        return
+    for buffer in model.buffers():
+        if buffer.is_floating_point():
+            dist.all_reduce(buffer, op=dist.ReduceOp.SUM)
+            buffer.div_(info.world_size)

@@ -130,6 +130,7 @@ class Trainer:
         self.loss_fn = build_loss(config.loss)
         self.augment = AugmentConfig(block_scale=tuple(self.cfg.block_scale))
         self.state = LoopState(epoch_sums={}, epoch_rows=[], step_rows=[])
+        self.data_root: str | None = None  # recorded in checkpoints so --resume can find the data
         use_amp = self.cfg.amp and self.device.type == "cuda"
         self.autocast: Callable[[], Any] = (
             (lambda: torch.autocast("cuda", dtype=torch.bfloat16))
@@ -145,7 +146,11 @@ class Trainer:
     def save_last(self) -> None:
         if not self.dist.is_main:
             return
-        state = {"sampler": self.sampler.state_dict(), "loop": self.state.to_json()}
+        state = {
+            "sampler": self.sampler.state_dict(),
+            "loop": self.state.to_json(),
+            "data": self.data_root,
+        }
         save_checkpoint(
             self.last_path, self.model, self.config, self.optimizer, self.scheduler, state
         )
@@ -182,6 +187,7 @@ class Trainer:
             self.autocast,
         )
         self.optimizer.step()
+        distributed.average_buffers(self.model, self.dist)
         return {**terms, "loss": float(loss)}
 
     # -- logs ----------------------------------------------------------------------------------
@@ -342,6 +348,7 @@ def train(
     torch.manual_seed(config.train.seed)  # weight initialisation
     model = build_model(config.model.name, **config.model.overrides)
     trainer = Trainer(model, config, TrainData(pairs, scans), run_dir, validator, progress, device)
+    trainer.data_root = str(root.resolve())
     if resume:
         trainer.resume()
     try:

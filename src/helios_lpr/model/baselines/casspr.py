@@ -17,9 +17,10 @@ Trained with the batch-hard triplet loss, margin 0.2 (``loss.kind: batch_hard_tr
 in the benchmark (it collapses after 35-40).
 
 Differences from the authors' code: our sparse convolutions and attention are plain PyTorch loops
-over neighbour tables (no CUDA kernels), the positional-embedding MLPs are Linear-ReLU-Linear, and
-the point branch's positional embedding uses the real point coordinates (the authors pass the /100
-coordinates through ``ME.utils.batched_coordinates``, which casts them to integers, i.e. all zeros).
+over neighbour tables (no CUDA kernels), the positional-embedding MLPs are Linear-ReLU-Linear (one
+per self-attention layer; the authors share one), and the point branch's positional embedding uses
+the real point coordinates (the authors pass the /100 coordinates through
+``ME.utils.batched_coordinates``, which casts them to integers, i.e. all zeros).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from torch import nn
 
 from helios_lpr.model.aggregation import GeM
 from helios_lpr.model.backbone import MinkFPN
-from helios_lpr.model.baselines.pointnetvlad import TNet, _apply_per_scan, pack_points, shared_mlp
+from helios_lpr.model.baselines.pointnetvlad import TNet, apply_per_scan, pack_points, shared_mlp
 from helios_lpr.model.sparse import (
     SparseTensor,
     coords_to_keys,
@@ -182,8 +183,8 @@ class PointBranch(nn.Module):
         self.mlp2 = shared_mlp([64, 64, 128, output_dim], batch_norm=True, last_relu=False)
 
     def forward(self, xyz: torch.Tensor, counts: list[int]) -> torch.Tensor:
-        x = self.mlp1(_apply_per_scan(xyz, self.input_transform(xyz, counts), counts))
-        return self.mlp2(_apply_per_scan(x, self.feature_transform(x, counts), counts))
+        x = self.mlp1(apply_per_scan(xyz, self.input_transform(xyz, counts), counts))
+        return self.mlp2(apply_per_scan(x, self.feature_transform(x, counts), counts))
 
 
 class CASSPR(nn.Module):

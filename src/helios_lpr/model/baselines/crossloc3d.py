@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from helios_lpr.model.baselines.logg3d import find_rows
 from helios_lpr.model.baselines.netvlad import NetVLAD
 from helios_lpr.model.sparse import (
     SparseBatchNorm,
@@ -35,7 +36,6 @@ from helios_lpr.model.sparse import (
     SparseECA,
     SparseReLU,
     SparseTensor,
-    _lookup,
     apply_kernel_map,
     coords_to_keys,
     cube_offsets,
@@ -78,7 +78,7 @@ class StridedConv3(nn.Module):
         cells = parents[:, None, 1:] + offsets[None]  # (Np, 27, 3)
         batch = parents[:, None, :1].expand(-1, 27, 1)
         keys = coords_to_keys(torch.cat([batch, cells], dim=2).reshape(-1, 4)).view(-1, 27)
-        feats = apply_kernel_map(x.feats, self.weight, _lookup(x, keys), "gemm")
+        feats = apply_kernel_map(x.feats, self.weight, find_rows(x, keys), "gemm")
         return SparseTensor(parents, feats, 2 * x.stride, x.batch_size)
 
 

@@ -32,7 +32,6 @@ from helios_lpr.model.sparse import (
     SparseConvTranspose,
     SparseReLU,
     SparseTensor,
-    _lookup,
     coords_to_keys,
     keys_to_coords,
 )
@@ -72,6 +71,16 @@ def voxelize_metric(
     return SparseTensor(keys_to_coords(unique), sums / counts[:, None], 1, len(points))
 
 
+def find_rows(x: SparseTensor, keys: torch.Tensor) -> torch.Tensor:
+    """Row of x holding each key (any shape), or len(x.coords) where the voxel does not exist."""
+    voxel_keys = coords_to_keys(x.coords)
+    order = torch.argsort(voxel_keys)
+    sorted_keys = voxel_keys[order]
+    pos = torch.searchsorted(sorted_keys, keys).clamp_(max=len(sorted_keys) - 1)
+    found = sorted_keys[pos] == keys
+    return torch.where(found, order[pos], torch.full_like(pos, len(sorted_keys)))
+
+
 def _cell_keys(x: SparseTensor, point_coords: torch.Tensor, corners: torch.Tensor) -> torch.Tensor:
     """Keys of the stride-s cells floor(p / s) s + corner s: (P, 4), (K, 3) -> (P, K)."""
     s = x.stride
@@ -85,10 +94,10 @@ def voxel_to_point(x: SparseTensor, point_coords: torch.Tensor) -> torch.Tensor:
     """Trilinear interpolation of x's features at the points (torchsparse ``voxel_to_point``):
     weights of missing corners are zeroed and the rest renormalised. (P, 4) -> (P, C)."""
     if x.stride == 1:
-        rows = _lookup(x, coords_to_keys(point_coords))
+        rows = find_rows(x, coords_to_keys(point_coords))
         return x.feats[rows]
     corners = _CORNERS.to(point_coords.device)
-    rows = _lookup(x, _cell_keys(x, point_coords, corners))  # (P, 8), N where absent
+    rows = find_rows(x, _cell_keys(x, point_coords, corners))  # (P, 8), N where absent
     s = x.stride
     frac = torch.remainder(point_coords[:, 1:], s).to(x.feats.dtype) / s  # (P, 3) in [0, 1)
     w = torch.where(corners[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(dim=2)
@@ -103,7 +112,7 @@ def point_to_voxel(
 ) -> SparseTensor:
     """Mean of the point features in each of x's voxels (torchsparse ``point_to_voxel``)."""
     zero = torch.zeros(1, 3, dtype=torch.int64, device=point_coords.device)
-    rows = _lookup(x, _cell_keys(x, point_coords, zero))[:, 0]
+    rows = find_rows(x, _cell_keys(x, point_coords, zero))[:, 0]
     if bool((rows == len(x.coords)).any()):
         raise ValueError("point_to_voxel: a point has no voxel at this stride")
     sums = feats.new_zeros(len(x.coords), feats.shape[1]).index_add(0, rows, feats)

@@ -86,14 +86,14 @@ class PointNetVLAD(nn.Module):
         xyz, batch = pack_points(points, "PointNetVLAD")
         batch_size = len(points)
         counts = [len(p) for p in points]
-        xyz = _apply_per_scan(xyz, self.input_transform(xyz, counts), counts)
+        xyz = apply_per_scan(xyz, self.input_transform(xyz, counts), counts)
         x = self.mlp1(xyz)  # (N, 64)
         if self.feature_transform is not None:
-            x = _apply_per_scan(x, self.feature_transform(x, counts), counts)
+            x = apply_per_scan(x, self.feature_transform(x, counts), counts)
         return self.netvlad(self.mlp2(x), batch, batch_size)
 
 
-def _apply_per_scan(x: torch.Tensor, transforms: torch.Tensor, counts: list[int]) -> torch.Tensor:
+def apply_per_scan(x: torch.Tensor, transforms: torch.Tensor, counts: list[int]) -> torch.Tensor:
     """Row vectors times each scan's matrix: (N, k) packed in scan order, (B, k, k) -> (N, k)."""
     return torch.cat([part @ t for part, t in zip(x.split(counts), transforms, strict=True)])
 
@@ -104,8 +104,9 @@ def pack_points(points: list[torch.Tensor], where: str) -> tuple[torch.Tensor, t
         raise ValueError(f"{where}: needs at least one scan")
     for b, cloud in enumerate(points):
         if cloud.ndim != 2 or cloud.shape[1] < 3 or cloud.shape[0] == 0:
-            raise ValueError(f"{where}: scan {b} must be a non-empty (N, 3|4) tensor, got "
-                             f"{tuple(cloud.shape)}")
+            raise ValueError(
+                f"{where}: scan {b} must be a non-empty (N, 3|4) tensor, got {tuple(cloud.shape)}"
+            )
     xyz = torch.cat([p[:, :3].float() for p in points])
     counts = torch.tensor([len(p) for p in points], device=xyz.device)
     batch = torch.repeat_interleave(torch.arange(len(points), device=xyz.device), counts)

@@ -1,0 +1,327 @@
+"""`helios demo`: the whole pipeline on the embedded simulated default, stage by stage, with caching.
+
+1. simulate the preset's dataset (train / val / test splits, four sensors, several sessions);
+2. overlap matrices (Eq. 3) of every place and the training tuples;
+3. train each learned method for the same small budget (HeLiOS-S and the strongest baselines);
+4. describe the test place with every method (learned, untrained reference, handcrafted);
+5. evaluate under the HeLiPR protocol (Table I layout) and measure runtime;
+6. write the HTML report; check sim-to-real on the real Avia/Aeva sample pairs when present.
+
+Every stage writes its output into the run folder and is skipped when that output exists, so a second
+run reuses the simulated data, overlaps and trained models.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from helios_lpr.config import HeliosConfig, apply_overrides
+
+log = logging.getLogger(__name__)
+
+LEARNED_DEFAULT = ("helios-s", "minkloc3dv2", "pointnetvlad")
+HANDCRAFTED_DEFAULT = ("solid", "scancontext")
+UNTRAINED_REFERENCE = "helios-s (untrained)"
+
+# The loss each method was published with (PROTOCOL.md 5); HeLiOS uses TSAP + guided triplet.
+METHOD_LOSS: dict[str, str] = {
+    "helios": "helios",
+    "helios-s": "helios",
+    "minkloc3dv2": "tsap",
+    "pointnetvlad": "lazy_quadruplet",
+    "logg3d": "batch_hard_triplet",
+    "casspr": "batch_hard_triplet",
+    "crossloc3d": "batch_hard_triplet",
+}
+
+
+@dataclass(frozen=True)
+class DemoPreset:
+    """Budget of one demo preset. Every learned method gets the same epochs and minutes."""
+
+    sim_preset: str
+    epochs: int
+    minutes_per_method: float
+    batch_size: int
+    chunk_size: int
+    milestones: tuple[int, ...]
+    runtime_scans: int  # scans timed for the runtime table
+
+
+DEMO_PRESETS: dict[str, DemoPreset] = {
+    "tiny": DemoPreset("tiny", epochs=1, minutes_per_method=0.5, batch_size=16, chunk_size=16,
+                       milestones=(100,), runtime_scans=3),
+    "demo": DemoPreset("demo", epochs=12, minutes_per_method=2.5, batch_size=64, chunk_size=32,
+                       milestones=(8,), runtime_scans=10),
+}
+
+
+@dataclass
+class DemoResult:
+    out_dir: Path
+    table_markdown: str
+    report_html: Path
+    results: dict[str, Any]
+    timings_s: dict[str, float] = field(default_factory=dict)
+    sim_to_real: dict[str, Any] | None = None
+
+
+Progress = Callable[[str], None]
+
+
+def get_preset(name: str) -> DemoPreset:
+    try:
+        return DEMO_PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown demo preset {name!r}; known: {', '.join(DEMO_PRESETS)}") from None
+
+
+def training_config(preset: DemoPreset, method: str, seed: int = 0) -> HeliosConfig:
+    """The resolved config that trains ``method`` within the preset's budget."""
+    if method not in METHOD_LOSS:
+        raise ValueError(f"no default loss for method {method!r}; known: {', '.join(METHOD_LOSS)}")
+    milestones = "[" + ", ".join(str(m) for m in preset.milestones) + "]"
+    return apply_overrides(
+        HeliosConfig(),
+        [
+            f"model.name={method}",
+            f"loss.kind={METHOD_LOSS[method]}",
+            f"train.epochs={preset.epochs}",
+            f"train.max_minutes={preset.minutes_per_method}",
+            f"train.batch_size={preset.batch_size}",
+            f"train.chunk_size={preset.chunk_size}",
+            f"train.milestones={milestones}",
+            f"train.seed={seed}",
+            "train.device=cpu",
+        ],
+    )
+
+
+def ensure_dataset(data_dir: Path, preset: DemoPreset, seed: int, progress: bool) -> Path:
+    """Simulate the dataset unless ``data_dir/dataset.json`` already describes the same preset+seed."""
+    from helios_lpr.simulation import simulate
+
+    manifest = data_dir / "dataset.json"
+    if manifest.exists():
+        meta = json.loads(manifest.read_text())
+        if meta.get("preset") == preset.sim_preset and meta.get("seed") == seed:
+            return data_dir
+        raise ValueError(
+            f"{data_dir} holds preset {meta.get('preset')!r} seed {meta.get('seed')!r}, not "
+            f"{preset.sim_preset!r} seed {seed}: choose another --out or delete it"
+        )
+    return simulate(preset.sim_preset, data_dir, seed=seed, progress=progress,
+                    workers=min(2, os.cpu_count() or 1))
+
+
+def ensure_overlaps_and_tuples(data_dir: Path, progress: bool) -> None:
+    """Overlap matrices of every split's places, tuples of the training split (cached on disk)."""
+    from helios_lpr.training.dataset import cache_overlaps, cache_tuples
+
+    config = HeliosConfig()
+    for split in ("train", "val", "test"):
+        if (data_dir / split).is_dir():
+            cache_overlaps(data_dir / split, config, progress)
+    cache_tuples(data_dir / "train", config, progress)
+
+
+def ensure_trained(data_dir: Path, run_dir: Path, config: HeliosConfig, progress: bool) -> Path:
+    """Train one method (resuming an interrupted run); returns the checkpoint used for evaluation."""
+    from helios_lpr.training.loop import train
+
+    done = run_dir / "done.json"
+    if not done.exists():
+        resume = (run_dir / "last.safetensors").exists()
+        rows = train(config, data_dir, run_dir, resume=resume, progress=progress,
+                     validate=(data_dir / "val").is_dir())
+        done.write_text(json.dumps({"epochs": len(rows)}, indent=1))
+    best = run_dir / "best.safetensors"
+    return best if best.exists() else run_dir / "last.safetensors"
+
+
+def test_location(data_dir: Path):
+    """The test split's (single) place with its overlap matrix."""
+    from helios_lpr.io import list_places, load_location
+    from helios_lpr.overlap import load_overlap
+
+    root = data_dir / "test"
+    places = list_places(root)
+    if not places:
+        raise ValueError(f"{root}: the test split has no place")
+    out = []
+    for place in places:
+        location = load_location(root, place)
+        out.append((location, load_overlap(root / f"overlap_{place}.npz", location)))
+    return out
+
+
+def describe_and_evaluate(method: str, describer, retriever, data_dir: Path, cache: Path,
+                          progress: bool) -> Any:
+    """Descriptors of the test place(s) (cached as .npz) and their evaluation."""
+    from helios_lpr.evaluation import evaluate
+    from helios_lpr.evaluation.descriptors import (
+        describe_location,
+        load_descriptors,
+        save_descriptors,
+    )
+    from helios_lpr.evaluation.protocol import merge_results
+
+    results = []
+    for location, overlap in test_location(data_dir):
+        path = cache / f"descriptors_{location.place}.npz"
+        if path.exists():
+            desc = load_descriptors(path)
+        else:
+            desc = describe_location(location, describer, progress=progress)
+            save_descriptors(path, desc)
+        results.append(evaluate(desc, overlap, location, HeliosConfig().eval, retriever=retriever))
+    result = merge_results(results, method=method) if len(results) > 1 else results[0]
+    result.method = method
+    return result
+
+
+def runtime_of(describer, retriever, data_dir: Path, n_scans: int) -> Any:
+    """Table V split for one method: inference on raw test scans + retrieval against its database."""
+    from helios_lpr.evaluation.runtime import runtime_report
+    from helios_lpr.io import load_scan
+
+    location, _ = test_location(data_dir)[0]
+    paths = [p for seq in location.sequences for p in seq.scan_paths]
+    step = max(1, len(paths) // max(1, n_scans))
+    scans = [load_scan(p, "benchmark") for p in paths[::step][:n_scans]]
+    db = describer(scans)
+    return runtime_report(np.repeat(db, max(1, 1600 // len(db) + 1), axis=0)[:1600], db,
+                          describe=describer, scans=scans, retriever=retriever)
+
+
+def real_data_dir() -> Path | None:
+    """``HELIOS_REAL_DATA`` or ``../shared/data/real`` next to the working directory, if present."""
+    env = os.environ.get("HELIOS_REAL_DATA")
+    candidates = [Path(env)] if env else []
+    candidates += [Path.cwd().parent / "shared" / "data" / "real", Path.cwd() / "shared" / "data" / "real"]
+    for path in candidates:
+        if (path / "helipr_avia").is_dir() and (path / "helipr_aeva").is_dir():
+            return path
+    return None
+
+
+def sim_to_real(model, real_dir: Path) -> dict[str, Any]:
+    """Does each real Avia scan's nearest Aeva descriptor belong to the scan taken at the same moment?"""
+    from helios_lpr import describe
+    from helios_lpr.io import load_scan
+
+    avia_files = sorted((real_dir / "helipr_avia").glob("*.bin"))
+    aeva_files = [real_dir / "helipr_aeva" / f.name for f in avia_files]
+    pairs = [(a, b) for a, b in zip(avia_files, aeva_files, strict=True) if b.exists()]
+    if len(pairs) < 2:
+        raise ValueError(f"{real_dir}: need at least 2 Avia/Aeva pairs with matching names")
+    avia = describe(model, [load_scan(a, "helipr-avia") for a, _ in pairs])
+    aeva = describe(model, [load_scan(b, "helipr-aeva") for _, b in pairs])
+    dist = np.linalg.norm(avia[:, None, :] - aeva[None, :, :], axis=-1)  # (n, n)
+    nearest = dist.argmin(axis=1)
+    correct = nearest == np.arange(len(pairs))
+    return {
+        "pairs": [a.name for a, _ in pairs],
+        "nearest_aeva": [pairs[j][1].name for j in nearest],
+        "correct": int(correct.sum()),
+        "n": len(pairs),
+        "accuracy": float(correct.mean()),
+        "chance": 1.0 / len(pairs),
+        "distances": dist.round(4).tolist(),
+    }
+
+
+def run_demo(
+    out_dir: str | Path = "runs/demo",
+    preset: str = "demo",
+    methods: Sequence[str] | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    say: Progress = log.info,
+) -> DemoResult:
+    """Run every stage (skipping those whose outputs exist) and write the report."""
+    from helios_lpr.evaluation import write_report
+    from helios_lpr.evaluation.descriptors import (
+        handcrafted_describer,
+        method_retriever,
+        model_describer,
+    )
+    from helios_lpr.evaluation.report import table_markdown
+    from helios_lpr.handcrafted import METHODS
+    from helios_lpr.model import build_model, list_models
+    from helios_lpr.training.checkpoint import load_model
+
+    spec = get_preset(preset)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    methods = list(methods) if methods else [*LEARNED_DEFAULT, *HANDCRAFTED_DEFAULT]
+    unknown = [m for m in methods if m not in METHODS and m not in list_models()]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; models: {list_models()}, "
+                         f"handcrafted: {sorted(METHODS)}")
+    learned = [m for m in methods if m not in METHODS]
+    timings: dict[str, float] = {}
+
+    def stage(name: str, fn: Callable[[], Any]) -> Any:
+        say(f"[{len(timings) + 1}] {name} ...")
+        start = time.perf_counter()
+        value = fn()
+        timings[name] = time.perf_counter() - start
+        say(f"    {name}: {timings[name]:.1f} s")
+        return value
+
+    data_dir = out / "data"
+    stage("simulate", lambda: ensure_dataset(data_dir, spec, seed, progress))
+    stage("overlap + mining", lambda: ensure_overlaps_and_tuples(data_dir, progress))
+
+    describers: dict[str, tuple[Any, Any]] = {}
+    models: dict[str, Any] = {}
+    for method in learned:
+        run_dir = out / "runs" / method
+        config = training_config(spec, method, seed)
+        ckpt = stage(f"train {method}",
+                     lambda c=config, r=run_dir: ensure_trained(data_dir, r, c, progress))
+        models[method] = load_model(ckpt)
+        describers[method] = (model_describer(models[method]), None)
+    if "helios-s" in learned:
+        import torch
+
+        torch.manual_seed(seed)
+        describers[UNTRAINED_REFERENCE] = (model_describer(build_model("helios-s")), None)
+    for method in methods:
+        if method in METHODS:
+            describers[method] = (handcrafted_describer(METHODS[method]),
+                                  method_retriever(METHODS[method]))
+
+    results: dict[str, Any] = {}
+    runtime: dict[str, Any] = {}
+    for name, (describer, retriever) in describers.items():
+        cache = out / "descriptors" / name.replace(" ", "_").replace("(", "").replace(")", "")
+        cache.mkdir(parents=True, exist_ok=True)
+        results[name] = stage(f"evaluate {name}", lambda d=describer, r=retriever, c=cache, n=name:
+                              describe_and_evaluate(n, d, r, data_dir, c, progress))
+        runtime[name] = runtime_of(describer, retriever, data_dir, spec.runtime_scans)
+
+    real = real_data_dir()
+    check = None
+    if real is not None and "helios-s" in models:
+        check = stage("sim-to-real check", lambda: sim_to_real(models["helios-s"], real))
+    locations = [loc for loc, _ in test_location(data_dir)]
+    extra = {"preset": preset, "seed": seed, "methods": methods, "timings_s": timings,
+             "budget": {"epochs": spec.epochs, "minutes_per_method": spec.minutes_per_method,
+                        "batch_size": spec.batch_size}}
+    if check is not None:
+        extra["sim_to_real"] = {k: check[k] for k in ("pairs", "nearest_aeva", "correct", "n",
+                                                      "accuracy", "chance")}
+    files = write_report(results, out / "report", location=locations, extra=extra, runtime=runtime,
+                         title=f"helios demo ({preset})")
+    return DemoResult(out, table_markdown(results), files["html"], results, timings, check)

@@ -1,0 +1,23 @@
+"""Shared helpers of the model tests: LiDAR-like synthetic scans in benchmark units."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def lidar_like_scan(
+    rng: np.random.Generator, n: int = 2000, radius_m: float = 60.0
+) -> torch.Tensor:
+    """(n, 3) float32 /100 units: ground ring + walls + poles around a sensor at the origin."""
+    k = n // 3
+    r = radius_m * np.sqrt(rng.uniform(0.01, 1, k))
+    a = rng.uniform(-np.pi, np.pi, k)
+    ground = np.stack([r * np.cos(a), r * np.sin(a), np.full(k, -1.8) + rng.normal(0, 0.05, k)], 1)
+    t = rng.uniform(-radius_m, radius_m, k)
+    side = rng.choice([-12.0, 15.0], k)
+    walls = np.stack([t, side + rng.normal(0, 0.1, k), rng.uniform(-1.8, 6, k)], 1)
+    m = n - 2 * k
+    centres = rng.uniform(-radius_m / 2, radius_m / 2, (8, 2))[rng.integers(0, 8, m)]
+    poles = np.concatenate([centres + rng.normal(0, 0.2, (m, 2)), rng.uniform(-1.8, 8, (m, 1))], 1)
+    return torch.from_numpy((np.concatenate([ground, walls, poles]) / 100.0).astype(np.float32))

@@ -1,0 +1,146 @@
+"""simulate(): the dataset root layout, the manifest, determinism, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from helios_lpr.io import list_places, list_sequences, load_scan
+from helios_lpr.simulation import DatasetSpec, PlaceSpec, get_preset, simulate
+
+MINI = DatasetSpec(
+    "mini",
+    (
+        PlaceSpec("train", "Mini", "town", 2, 16.0, 110.0),
+        PlaceSpec("test", "Tiny", "bridge", 1, 11.0, 120.0),
+    ),
+    sensors=("Avia", "Velodyne"),
+)
+
+
+def _files(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def mini_root(tmp_path_factory):
+    return simulate(MINI, tmp_path_factory.mktemp("mini"), seed=3, progress=False)
+
+
+def test_layout_manifest_and_scans_follow_the_benchmark_contract(mini_root):
+    manifest = json.loads((mini_root / "dataset.json").read_text())
+    assert manifest["preset"] == "mini" and manifest["seed"] == 3
+    assert manifest["splits"]["train"]["Mini"]["sessions"] == 2
+    assert list_places(mini_root / "train") == ["Mini"]
+    seqs = list_sequences(mini_root / "train", "Mini")
+    assert [s.name for s in seqs] == [
+        "Mini01-Avia",
+        "Mini01-Velodyne",
+        "Mini02-Avia",
+        "Mini02-Velodyne",
+    ]
+    for seq in seqs:
+        assert 3 <= len(seq) <= 6 and seq.poses is not None
+        np.testing.assert_allclose(seq.positions_m, seq.poses[:, :2, 3], atol=1e-5)
+        assert manifest["splits"]["train"]["Mini"]["folders"][seq.name] == len(seq)
+        points = load_scan(seq.scan_paths[0], "benchmark")
+        assert (
+            points.shape == (8192, 4)
+            and np.linalg.norm(points[:, :3], axis=1).max() <= 100.0 + 1e-3
+        )
+    # all sensors of a session share the keyframe stamps; sessions are on different days
+    a, v = seqs[0], seqs[1]
+    np.testing.assert_array_equal(a.timestamps_ns, v.timestamps_ns)
+    assert seqs[2].timestamps_ns[0] - a.timestamps_ns[0] >= 86_400 * 10**9
+    # keyframes every 5 m (the toolbox rule, on the vehicle position)
+    steps = np.linalg.norm(np.diff(v.positions_m, axis=0), axis=1)
+    assert np.all(steps > 4.5) and np.all(steps < 7.0)
+
+
+def test_same_seed_gives_byte_identical_files(mini_root, tmp_path):
+    again = simulate(MINI, tmp_path / "again", seed=3, progress=False)
+    assert _files(mini_root) == _files(again)
+
+
+def test_another_seed_gives_another_world():
+    from helios_lpr.simulation.dataset import plan_place
+
+    a = plan_place(MINI.places[0], 0, seed=3)
+    b = plan_place(MINI.places[0], 0, seed=4)
+    assert a.world.static.vertices.shape != b.world.static.vertices.shape or not np.allclose(
+        a.world.static.vertices, b.world.static.vertices
+    )
+
+
+def test_presets_are_well_formed():
+    for name in ("tiny", "demo", "paper"):
+        spec = get_preset(name)
+        splits = {p.split for p in spec.places}
+        assert "train" in splits and "test" in splits
+        assert len({p.name for p in spec.places}) == len(spec.places)
+    assert {p.kind for p in get_preset("paper").places if p.split == "test"} == {
+        "town",
+        "roundabout",
+        "bridge",
+    }
+    with pytest.raises(ValueError, match="unknown simulation preset"):
+        get_preset("huge")
+    with pytest.raises(ValueError, match="letters only"):
+        PlaceSpec("train", "Town1", "town", 1, 10.0, 100.0)
+
+
+def test_cli_rejects_an_unknown_preset(tmp_path):
+    from helios_lpr.cli import app
+
+    result = CliRunner().invoke(app, ["simulate", "--preset", "huge", "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "unknown preset" in result.output
+
+
+def test_preview_renders_a_scan_and_the_trajectory_map(tmp_path):
+    from helios_lpr.simulation.preview import render_preview
+
+    paths = render_preview(MINI, tmp_path, seed=3, sensors=("Avia",))
+    assert sorted(p.name for p in paths) == ["scan_Avia.png", "trajectories.png"]
+    assert all(0 < p.stat().st_size < 300_000 and p.read_bytes()[:4] == b"\x89PNG" for p in paths)
+
+
+@pytest.mark.slow
+def test_cli_preview_writes_small_pngs(tmp_path):
+    from helios_lpr.cli import app
+
+    result = CliRunner().invoke(
+        app, ["simulate", "--preset", "tiny", "--out", str(tmp_path), "--preview"]
+    )
+    assert result.exit_code == 0, result.output
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert pngs == [
+        "scan_Aeva.png",
+        "scan_Avia.png",
+        "scan_Ouster.png",
+        "scan_Velodyne.png",
+        "trajectories.png",
+    ]
+    assert all(0 < (tmp_path / p).stat().st_size < 300_000 for p in pngs)
+
+
+@pytest.mark.slow
+def test_tiny_preset_through_the_cli_is_deterministic(tmp_path):
+    from helios_lpr.cli import app
+
+    runner = CliRunner()
+    for name in ("a", "b"):
+        result = runner.invoke(
+            app, ["simulate", "--preset", "tiny", "--out", str(tmp_path / name), "--no-progress"]
+        )
+        assert result.exit_code == 0, result.output
+    assert _files(tmp_path / "a") == _files(tmp_path / "b")
+    assert len(list_sequences(tmp_path / "a" / "test", "Town")) == 8
+
+
+@pytest.mark.slow
+def test_parallel_workers_write_the_same_files(mini_root, tmp_path):
+    parallel = simulate(MINI, tmp_path / "par", seed=3, progress=False, workers=2)
+    assert _files(mini_root) == _files(parallel)
