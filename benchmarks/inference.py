@@ -24,7 +24,14 @@ import torch
 
 from helios_lpr.model import build_model
 from helios_lpr.model.describe import to_model_input
-from helios_lpr.model.sparse import SparseConv, SparseConvTranspose, set_conv_algorithm
+from helios_lpr.model.quantize import quantize
+from helios_lpr.model.sparse import (
+    SparseConv,
+    SparseConvTranspose,
+    SparseTensor,
+    down_map,
+    set_conv_algorithm,
+)
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 # (file, format names to try: the CONTRACT.md spelling first, then the reader's short name)
@@ -36,8 +43,7 @@ SAMPLES = [
 
 
 def synthetic_scan(rng: np.random.Generator, n: int = 8192, radius_m: float = 80.0) -> np.ndarray:
-    """(n, 3) metres: ground, two building faces and poles around the sensor (a street-like
-    scene)."""
+    """(n, 3) metres: ground, two building faces and poles around the sensor (a street)."""
     k = n // 3
     r = radius_m * np.sqrt(rng.uniform(0.005, 1, k))
     a = rng.uniform(-np.pi, np.pi, k)
@@ -52,8 +58,7 @@ def synthetic_scan(rng: np.random.Generator, n: int = 8192, radius_m: float = 80
 
 
 def load_scans(rng: np.random.Generator) -> tuple[list[torch.Tensor], list[str]]:
-    """Benchmark-unit inputs (8192 points each): the real samples if readable, else 3 synthetic
-    scans."""
+    """Benchmark-unit inputs (8192 points each): real samples if readable, else 3 synthetic."""
     scans, names = [], []
     try:
         from helios_lpr.io import load_scan
@@ -78,10 +83,13 @@ def load_scans(rng: np.random.Generator) -> tuple[list[torch.Tensor], list[str]]
 class StageTimer:
     """Wall time inside modules of given kinds (forward pre/post hooks; outermost call only)."""
 
-    def __init__(self, model: torch.nn.Module, kinds: dict[str, tuple[type, ...]], sync) -> None:
+    def __init__(
+        self, model: torch.nn.Module, kinds: dict[str, tuple[type, ...]], sync, clock
+    ) -> None:
         self.totals: dict[str, float] = defaultdict(float)
         self._start: dict[int, float] = {}
         self._sync = sync
+        self._clock = clock
         self._handles = []
         for module in model.modules():
             for name, types in kinds.items():
@@ -91,12 +99,12 @@ class StageTimer:
 
     def _pre(self, module, args) -> None:
         self._sync()
-        self._start[id(module)] = time.perf_counter()
+        self._start[id(module)] = self._clock()
 
     def _post(self, name: str):
         def hook(module, args, output) -> None:
             self._sync()
-            self.totals[name] += time.perf_counter() - self._start.pop(id(module))
+            self.totals[name] += self._clock() - self._start.pop(id(module))
 
         return hook
 
@@ -105,12 +113,13 @@ class StageTimer:
             h.remove()
 
 
-def time_algorithms(model, scans, algorithms, repeats: int, sync) -> dict[str, tuple[float, float]]:
+def time_algorithms(
+    model, scans, algorithms, repeats: int, sync, clock=time.perf_counter
+) -> dict[str, tuple[float, float]]:
     """(median, min) ms per scan for each algorithm, batch 1.
 
-    The algorithms are interleaved scan by scan, so a burst of load from other processes hits all
-    of them
-    alike; one warm-up pass first.
+    The algorithms are interleaved scan by scan, so a burst of load from other processes hits all of
+    them alike; one warm-up pass first.
     """
     times: dict[str, list[float]] = {a: [] for a in algorithms}
     with torch.inference_mode():
@@ -123,15 +132,15 @@ def time_algorithms(model, scans, algorithms, repeats: int, sync) -> dict[str, t
                 for algorithm in algorithms:
                     set_conv_algorithm(model, algorithm)
                     sync()
-                    start = time.perf_counter()
+                    start = clock()
                     model([s])
                     sync()
-                    times[algorithm].append(1000 * (time.perf_counter() - start))
+                    times[algorithm].append(1000 * (clock() - start))
     set_conv_algorithm(model, "auto")
     return {a: (statistics.median(t), min(t)) for a, t in times.items()}
 
 
-def stage_shares(model, scans, sync) -> dict[str, float]:
+def stage_shares(model, scans, sync, clock=time.perf_counter) -> dict[str, float]:
     from helios_lpr.model.aggregation import SALAD
     from helios_lpr.model.attention import LocalSphericalAttention
 
@@ -140,13 +149,13 @@ def stage_shares(model, scans, sync) -> dict[str, float]:
         "attention": (LocalSphericalAttention,),
         "aggregation": (SALAD,),
     }
-    timer = StageTimer(model, kinds, sync)
+    timer = StageTimer(model, kinds, sync, clock)
     with torch.inference_mode():
-        start = time.perf_counter()
+        start = clock()
         for s in scans:
             model([s])
         sync()
-        total = time.perf_counter() - start
+        total = clock() - start
     timer.remove()
     return {name: timer.totals[name] / total for name in kinds}
 
@@ -160,20 +169,40 @@ def main() -> None:
     parser.add_argument("--models", nargs="+", default=["helios-s", "helios"])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--skip-naive", action="store_true", help="only the fast algorithms")
+    parser.add_argument(
+        "--clock",
+        choices=["wall", "cpu"],
+        default="wall",
+        help="wall clock, or process CPU time (robust on an oversubscribed machine; = wall on an "
+        "idle one with 1 thread, the sum over threads with more)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     rng = np.random.default_rng(0)
     scans, names = load_scans(rng)
     scans = [s.to(device) for s in scans]
-    print(f"device {device}, threads {torch.get_num_threads()}, scans: {', '.join(names)}")
+    print(
+        f"device {device}, threads {torch.get_num_threads()}, clock {args.clock}, "
+        f"scans: {', '.join(names)}"
+    )
+    voxels = []
+    for s in scans:
+        x = quantize([s])
+        counts = [x.coords.shape[0]]
+        for _ in range(4):
+            x = SparseTensor(down_map(x).parent_coords, x.feats[:0], 2 * x.stride, 1)
+            counts.append(x.coords.shape[0])
+        voxels.append(" / ".join(map(str, counts)))
+    print(f"voxels at strides 1 / 2 / 4 / 8 / 16: {'; '.join(voxels)}")
     algorithms = ["auto", "gemm", "grouped"] + ([] if args.skip_naive else ["naive"])
     for name in args.models:
         torch.manual_seed(0)
         model = build_model(name).to(device).eval()
-        row = time_algorithms(model, scans, algorithms, args.repeats, sync)
-        shares = stage_shares(model, scans, sync)
+        row = time_algorithms(model, scans, algorithms, args.repeats, sync, clock)
+        shares = stage_shares(model, scans, sync, clock)
         timings = ", ".join(f"{a} {med:.1f} (min {low:.1f})" for a, (med, low) in row.items())
         share_text = ", ".join(f"{k} {100 * v:.0f} %" for k, v in shares.items())
         print(f"{name:9s} ms/scan median (min): {timings}")

@@ -229,8 +229,9 @@ def main() -> None:
         print(
             f"naive N={args.naive_at}: {naive['gated_pairs']} pairs in the gate; per pair (fresh "
             f"voxels + KD-trees) {naive['seconds_per_pair'] * 1e3:.2f} ms wall, "
-            f"gate loop {naive['gate_loop_seconds']:.1f} s -> {naive['extrapolated_seconds']:.0f} s "
-            f"wall, {naive['extrapolated_cpu_seconds']:.0f} s CPU"
+            f"gate loop {naive['gate_loop_seconds']:.1f} s -> "
+            f"{naive['extrapolated_seconds']:.0f} s wall, "
+            f"{naive['extrapolated_cpu_seconds']:.0f} s CPU"
         )
         print(
             f"values: {naive['sampled_pairs']} sampled pairs identical: "

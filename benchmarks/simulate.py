@@ -40,7 +40,9 @@ def _drive(frames: int, seed: int = 0, kind: str = "town"):
 
     spec = PlaceSpec("test", "Bench", kind, 1, 250.0, 240.0)
     plan = plan_place(spec, 0, seed)
-    session = make_session(plan.world, 0, stream(seed, 0, "session", 0))
+    session = make_session(
+        plan.world, 0, stream(seed, 0, "session", 0), plan.routes[0].positions_m[:, :2]
+    )
     keys = plan.keyframes[0]
     return plan, session, keys[np.linspace(0, len(keys) - 1, frames).astype(int)]
 
@@ -195,6 +197,11 @@ def difficulty(root: Path, place: str, radius_m: float) -> None:
             (same if q_sensor == db_sensor else cross).append(recall)
         print(f"| {q_sensor} | " + " | ".join(f"{r:.2f}" for r in row) + " |")
     print(f"mean same-sensor R@1 {np.mean(same):.3f}, mean cross-sensor R@1 {np.mean(cross):.3f}")
+    q_all = sum(len(by[(s, sensors[0])]) for s in sessions[1:])
+    print(
+        f"queries per pair with a positive: {total} of {q_all} (last pair); database size "
+        f"{len(by[(sessions[0], sensors[-1])])}"
+    )
 
 
 def main() -> None:

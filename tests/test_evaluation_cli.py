@@ -188,7 +188,10 @@ def test_evaluate_real_checkpoint(tmp_path):
     root = tmp_path / "data"
     for sensor in ("Aeva", "Ouster"):
         stamps = 10**13 + np.arange(4, dtype=np.int64) * 10**10
-        scans = [rng.uniform(-0.5, 0.5, (8192, 4)).astype(np.float32) for _ in range(4)]
+        scans = [
+            np.hstack([rng.uniform(-0.5, 0.5, (8192, 3)), rng.random((8192, 1))]).astype(np.float32)
+            for _ in range(4)
+        ]
         write_sequence(root / f"Town01-{sensor}", stamps, scans, np.zeros((4, 2)))
     location = load_location(root, "Town")
     om = OverlapMatrix(sp.identity(8, format="csr", dtype=np.float32), location.names, [4, 4])
@@ -200,3 +203,16 @@ def test_evaluate_real_checkpoint(tmp_path):
                   "--pair", "Town01-Ouster:Town01-Aeva", "--json", tmp_path / "o.json")  # fmt: skip
     assert result.exit_code == 0, result.output
     assert json.loads((tmp_path / "o.json").read_text())["pairs"][0]["recall"] is None
+
+
+def test_evaluate_reads_the_benchmark_text_overlap(dataset, tmp_path):
+    from helios_lpr.overlap import export_text
+
+    root, desc_file, location, om, desc = dataset
+    text = export_text(om, tmp_path / "overlap_matrix_validation_Town.txt")
+    out_txt, out_npz = tmp_path / "t.json", tmp_path / "n.json"
+    for overlap, out in ((text, out_txt), (root / "overlap_Town.npz", out_npz)):
+        result = _run("evaluate", root, "--place", "Town", "--overlap", overlap,
+                      "--descriptors", desc_file, "--json", out)  # fmt: skip
+        assert result.exit_code == 0, result.output
+    assert json.loads(out_txt.read_text()) == json.loads(out_npz.read_text())

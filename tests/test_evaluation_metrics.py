@@ -39,6 +39,11 @@ def test_pr_curve_and_f1max_by_hand():
     assert curve.f1_max == pytest.approx(max(f1, 2 * 1 * (1 / 3) / (4 / 3)))
 
 
+def test_pr_curve_of_no_queries_is_empty():
+    curve = pr_curve(np.zeros(0), np.zeros(0, bool), np.zeros(0, bool))
+    assert curve.thresholds.size == 0 and curve.f1_max == 0.0
+
+
 def test_pr_curve_accepts_ties_together_and_validates():
     curve = pr_curve(np.array([1.0, 1.0]), np.array([True, False]), np.array([True, True]))
     np.testing.assert_allclose(curve.precision, [0.5])

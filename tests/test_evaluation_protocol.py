@@ -140,6 +140,8 @@ def test_intra_size_guard_and_default_minimum():
     # The benchmark's minimum of 30 older scans leaves nothing in a 20-scan folder: recall None.
     default = evaluate(desc, ov, loc, pairs=[("Town01-Ouster", "Town01-Ouster")]).pairs[0]
     assert default.recall is None and default.num_evaluated == 0
+    assert default.num_queries == 0 and default.f1_max == 0.0
+    assert default.to_json(detail=True)["num_queries"] == 0
 
 
 def test_intra_with_long_folder_matches_per_query_brute_force(rng):

@@ -24,12 +24,11 @@ def test_faiss_flat_equals_brute_force_numpy(rng, n_queries, metric):
     np.testing.assert_array_equal(f_idx, b_idx)
     np.testing.assert_allclose(f_dist, b_dist, rtol=1e-5, atol=1e-4)
     # And both equal a plain float64 argsort.
-    diff = db[None].astype(np.float64) - queries[:, None].astype(np.float64)
-    full = (
-        (diff**2).sum(-1)
-        if metric == "l2"
-        else -(queries.astype(np.float64) @ db.T.astype(np.float64))
-    )
+    db64, q64 = db.astype(np.float64), queries.astype(np.float64)
+    if metric == "l2":
+        full = np.stack([((db64 - q) ** 2).sum(axis=1) for q in q64])  # (Q, M)
+    else:
+        full = -(q64 @ db64.T)
     np.testing.assert_array_equal(np.argsort(full, axis=1, kind="stable")[:, :30], b_idx)
     assert np.all(np.diff(f_dist, axis=1) >= 0)  # sorted, smaller = closer
 

@@ -223,3 +223,10 @@ def test_write_records_aeva_layout_follows_fields_and_stamp(tmp_path):
         write_records(tmp_path / f"{OLD + 0}.bin", new, "aeva")
     with pytest.raises(ValueError, match="lack the avia fields"):
         write_records(tmp_path / "x.bin", old, "avia")
+
+
+def test_contract_format_names_are_accepted():
+    from helios_lpr.io.records import canonical_format
+
+    for sensor in ("ouster", "velodyne", "avia", "aeva"):
+        assert canonical_format(f"helipr-{sensor}") == sensor

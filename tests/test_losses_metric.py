@@ -13,7 +13,6 @@ from helios_lpr.losses import LOSSES, BatchMasks, build_loss, masks_from_overlap
 from helios_lpr.losses.guided_triplet import CombinedLoss, triplet_term
 from helios_lpr.losses.tsap import truncated_smooth_ap
 
-
 OURS = ["helios", "tsap", "tsap_all", "triplet_sn", "triplet_ps", "triplet_both"]
 
 

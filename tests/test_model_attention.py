@@ -276,9 +276,8 @@ def test_plans_are_cached_per_level_and_rebuilt_for_new_coordinates(rng):
     assert len(cached) == 2  # one cubic and one spherical plan
     second(x.replace_feats(x.feats * 2))  # same coords, same cache: reused
     assert all(x.cache[key] is plan for key, plan in cached.items())
-    other = SparseTensor(
-        x.coords.clone(), x.feats, 4, 1, x.cache
-    )  # a stale cache with other coords
+    # a stale cache handed over with other coordinates
+    other = SparseTensor(x.coords.clone(), x.feats, 4, 1, x.cache)
     first(other)
     assert all(other.cache[key] is not plan for key, plan in cached.items())
 

@@ -12,8 +12,8 @@ from helios_lpr.model import build_model
 from helios_lpr.model.attention import LocalSphericalAttention
 
 # (name, overrides, dimension): both presets, the paper's (m, l, e) ablation corners, the attention
-# ablation (none / full-radius / local without expansion / local + expansion = the default).
-# The presets run in the default suite, the other variants under -m slow.
+# ablation (none / full-radius / local without expansion / local + expansion = the default). The
+# presets run in the default suite, the other variants under -m slow.
 VARIANTS = [
     ("helios", {}, 8448),
     ("helios-s", {}, 256),
@@ -56,9 +56,8 @@ def test_shape_unit_norm_and_gradient_reaches_every_parameter(scans, name, overr
     assert not missing
     assert all(bool(torch.isfinite(p.grad).all()) for p in model.parameters())
     # Only the query/key RPE tables may get an exactly zero gradient: they act through the softmax,
-    # which
-    # is constant where every window of a module holds one voxel (cubic branches at stride >= 4,
-    # NETWORK.md bug 5; coarse spherical windows of small scans). At stride 2 they must learn.
+    # which is constant where every window of a module holds one voxel (cubic branches at stride >=
+    # 4, NETWORK.md bug 5; coarse spherical windows of small scans). At stride 2 they must learn.
     zero = {n for n, p in model.named_parameters() if not bool(p.grad.abs().sum() > 0)}
     assert all(n.endswith(("rpe.query", "rpe.key")) for n in zero), sorted(zero)
     assert not any(n.startswith("backbone.blocks.0.") for n in zero), sorted(zero)
@@ -73,8 +72,7 @@ def test_token_branch_exists_only_with_e_positive():
 
 def test_parameter_counts_match_network_md():
     # NETWORK.md 4: HeLiOS about 4.26 M; HeLiOS-S 4.18 M including the unused token MLP (0.26 M),
-    # which
-    # we do not build.
+    # which we do not build.
     n_helios = sum(p.numel() for p in _model("helios", {}).parameters())
     n_small = sum(p.numel() for p in _model("helios-s", {}).parameters())
     assert abs(n_helios - 4.26e6) < 0.02e6

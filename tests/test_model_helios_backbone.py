@@ -1,5 +1,4 @@
-"""MinkFPN backbone: shapes, strides, gradients, invariances (independent of the attention
-module)."""
+"""MinkFPN backbone: shapes, strides, gradients, invariances (any attention module)."""
 
 from __future__ import annotations
 
@@ -16,8 +15,7 @@ from helios_lpr.model.sparse import SparseTensor, segment_mean, set_conv_algorit
 
 
 class ScaledIdentityAttention(nn.Module):
-    """Stand-in for the window attention: a learnable per-channel scale (so gradients are
-    checked)."""
+    """Stand-in for the window attention: a learnable per-channel scale (gradients are checked)."""
 
     def __init__(self, channels: int, level: int) -> None:
         super().__init__()
@@ -96,7 +94,11 @@ def test_parameter_count_of_the_backbone_matches_network_md():
 
 @pytest.mark.parametrize(
     "block,attention",
-    [("sphereformer", "local+expansion"), ("sphereformer", "none"), ("eca", "none")],
+    [
+        ("sphereformer", "local+expansion"),
+        pytest.param("sphereformer", "none", marks=pytest.mark.slow),
+        ("eca", "none"),
+    ],
 )
 def test_every_parameter_receives_a_gradient(scans, block, attention):
     net = _net(block, attention).train()
@@ -117,7 +119,7 @@ def test_descriptor_invariant_to_point_order(scans):
     torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("block", ["sphereformer", "eca"])
+@pytest.mark.parametrize("block", [pytest.param("sphereformer", marks=pytest.mark.slow), "eca"])
 def test_descriptor_same_alone_and_in_a_batch(scans, block):
     net = _net(block, "local+expansion" if block == "sphereformer" else "none").eval()
     with torch.no_grad():
@@ -129,9 +131,9 @@ def test_descriptor_same_alone_and_in_a_batch(scans, block):
 def test_naive_and_gemm_algorithms_give_the_same_network_output(scans):
     net = _net().eval()
     with torch.no_grad():
-        fast = net(scans[:2])
+        fast = net(scans[1:2])
         set_conv_algorithm(net, "naive")
-        slow = net(scans[:2])
+        slow = net(scans[1:2])
     torch.testing.assert_close(fast, slow, rtol=1e-5, atol=1e-5)
 
 

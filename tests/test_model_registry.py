@@ -1,5 +1,4 @@
-"""Model registry and `helios_lpr.describe`: names, overrides, preprocessing, eval mode,
-batching."""
+"""Model registry and `helios_lpr.describe`: names, overrides, preprocessing, batching."""
 
 from __future__ import annotations
 

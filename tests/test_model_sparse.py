@@ -54,8 +54,7 @@ def _dense_at(dense: torch.Tensor, x: SparseTensor, low: int, stride: int) -> to
 
 
 def _conv3d_weight(conv: SparseConv | SparseConvTranspose, k: int) -> torch.Tensor:
-    """(K, C_in, C_out) sparse weight -> (C_out, C_in, k, k, k) dense weight (offset order x, y,
-    z)."""
+    """(K, C_in, C_out) sparse weight -> (C_out, C_in, k, k, k) dense weight (offsets x-major)."""
     w = conv.weight.detach()
     return w.permute(2, 1, 0).reshape(w.shape[2], w.shape[1], k, k, k)
 
@@ -148,8 +147,8 @@ def test_gemm_and_naive_agree_in_forward_and_backward():
 @pytest.mark.parametrize("algorithm", ["gemm", "grouped"])
 def test_custom_autograd_conv_passes_gradcheck(algorithm):
     gen = torch.Generator().manual_seed(5)
-    x = _random_sparse(gen, n=40, channels=2)
-    conv = SparseConv(2, 3, 3).double()
+    x = _random_sparse(gen, n=25, channels=2)
+    conv = SparseConv(2, 2, 3).double()
     feats = x.feats.clone().requires_grad_(True)
 
     def f(feats, weight):

@@ -7,6 +7,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from helios_lpr.io import load_location, load_scan
 from helios_lpr.overlap import merge_shards, overlap, overlap_matrix, parse_shard
@@ -140,3 +142,64 @@ def test_unreadable_scan_names_the_file(town, tmp_path):
     victim.write_bytes(b"\0" * 100)
     with pytest.raises(ValueError, match=victim.name):
         overlap_matrix(load_location(tmp_path, "Bridge"), progress=False)
+
+
+def lattice_location(clouds: list[np.ndarray]) -> tuple[Location, dict]:
+    """In-memory scans (identity poses) behind fake paths, read through ``scan_loader``."""
+    from pathlib import Path
+
+    from helios_lpr.types import Sequence
+
+    paths = [Path(f"/nowhere/Grid01-Ouster/LiDAR/{i}.bin") for i in range(len(clouds))]
+    seq = Sequence(
+        "Grid01-Ouster",
+        Path("/nowhere/Grid01-Ouster"),
+        paths,
+        np.arange(len(clouds), dtype=np.int64),
+        np.zeros((len(clouds), 2)),
+        np.tile(np.eye(4), (len(clouds), 1, 1)),
+    )
+    return Location("Grid", [seq]), dict(zip(paths, clouds, strict=True))
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_borderline_distances_are_decided_like_the_pairwise_function(seed):
+    # Points 16 m apart (one per voxel, so centroids are the points) and partners displaced by
+    # 5.8-6.2 m in random directions, plus exact 6 m steps: every pair straddles tau = 6 m, in all
+    # cell alignments, so the grid pre-filter must agree with the KD-tree point by point.
+    rng = np.random.default_rng(seed)
+    a = 16.0 * rng.choice(20, size=(300, 3), replace=True) + rng.uniform(0.2, 3.8, size=(300, 3))
+    a = np.unique(a, axis=0)
+    direction = rng.normal(size=a.shape)
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    b = a + direction * rng.uniform(5.8, 6.2, size=(len(a), 1))
+    c = a + np.eye(3)[rng.integers(0, 3, size=len(a))] * rng.choice([-6.0, 6.0], size=(len(a), 1))
+    clouds = [a, b, c, b[: len(b) // 2]]
+    location, store = lattice_location(clouds)
+    om = overlap_matrix(location, workers=1, progress=False, scan_loader=store.__getitem__)
+    dense = om.matrix.toarray()
+    assert 0.2 < dense[0, 1] < 0.8  # the pair really straddles tau
+    for i, x in enumerate(clouds):
+        for j, y in enumerate(clouds):
+            assert dense[i, j] == (1.0 if i == j else np.float32(overlap(x, y))), (i, j)
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), tau=st.sampled_from([6.0, 1.5, 0.75]))
+def test_grid_prefilter_never_contradicts_the_true_distance(seed, tau):
+    from scipy.spatial import cKDTree
+
+    from helios_lpr.overlap.matrix import CELL_FRACTION, MAYBE, NO, SURE, _grid_verdict
+
+    rng = np.random.default_rng(seed)
+    dst = rng.uniform(-5 * tau, 5 * tau, size=(40, 3))
+    query = dst[rng.integers(0, 40, size=8000)] + rng.normal(size=(8000, 3)) * tau
+    cell = tau * CELL_FRACTION
+    verdict = _grid_verdict(np.floor(dst / cell).astype(np.int32), np.floor(query / cell))
+    nearest, _ = cKDTree(dst).query(query)
+    assert np.all(nearest[verdict == SURE] < tau)
+    assert np.all(nearest[verdict == NO] >= tau)
+    # Most points are settled without the tree, both ways.
+    assert (verdict == SURE).mean() > 0.02 and (verdict == NO).mean() > 0.02
+    assert (verdict == MAYBE).mean() < 0.6

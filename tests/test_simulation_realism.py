@@ -25,7 +25,9 @@ def frames():
     from helios_lpr.simulation.session import make_session
 
     plan = plan_place(PlaceSpec("test", "Real", "town", 1, 200.0, 220.0), 0, seed=0)
-    session = make_session(plan.world, 0, stream(0, 0, "session", 0))
+    session = make_session(
+        plan.world, 0, stream(0, 0, "session", 0), plan.routes[0].positions_m[:, :2]
+    )
     keys = plan.keyframes[0][np.linspace(0, len(plan.keyframes[0]) - 1, 4).astype(int)]
     out = {}
     for name in ("Avia", "Aeva", "Ouster", "HDL64"):

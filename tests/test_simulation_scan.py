@@ -17,7 +17,7 @@ def drive():
     rng = np.random.default_rng(7)
     world = build_world("town", rng, size_m=150.0)
     route = make_route(world, session_path(world.roads, 0, 150.0, rng, None), rng)
-    session = make_session(world, 0, rng)
+    session = make_session(world, 0, rng, route.positions_m[:, :2])
     frames = np.linspace(10, len(route.poses) - 10, 3).astype(int)
     return world, route, session, frames
 
@@ -116,3 +116,15 @@ def test_raw_frames_round_trip_through_the_helipr_readers(drive, name, tmp_path)
         ahead = np.abs(np.arctan2(result.points[:, 1], result.points[:, 0])) < 0.1
         assert np.median(records["velocity"][ahead]) == pytest.approx(-8.0, abs=0.3)
         np.testing.assert_array_equal(records["line_index"], result.channel)
+
+
+def test_posed_scans_gives_sensor_frame_clouds_with_their_poses():
+    from helios_lpr.simulation import posed_scans
+
+    clouds = posed_scans(
+        "town", sensors=("Avia",), n=2, spacing_m=5.0, seed=1, size_m=120.0, sessions=2
+    )
+    assert len(clouds["Avia"]) == 4
+    (p0, pose0), (p1, pose1) = clouds["Avia"][:2]
+    assert p0.shape[1] == 4 and len(p0) > 5000 and pose0.shape == (4, 4)
+    assert 4.5 < np.linalg.norm(pose1[:2, 3] - pose0[:2, 3]) < 7.0  # 5 m keyframes

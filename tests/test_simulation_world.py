@@ -120,3 +120,13 @@ def test_porous_faces_let_about_their_share_of_rays_through():
         Material.BUILDING,
     }
     np.testing.assert_allclose(hits.cos_incidence, 1.0, atol=1e-5)
+
+
+def test_no_car_is_parked_where_the_session_drives(town):
+    rng = np.random.default_rng(4)
+    route = make_route(town, session_path(town.roads, 0, 200.0, rng, None), rng)
+    session = make_session(town, 0, np.random.default_rng(5), route.positions_m[:, :2])
+    parts = session.parts
+    car_xy = parts.vertices[parts.faces[parts.material == Material.CAR]].mean(1)[:, :2]
+    gap = np.linalg.norm(car_xy[:, None] - route.positions_m[None, :, :2], axis=-1).min(1)
+    assert len(car_xy) > 0 and gap.min() > 1.2  # the ego (1.9 m wide) never drives through a car

@@ -90,3 +90,35 @@ def test_frozen_batchnorm_stats_restores_running_stats():
         assert torch.equal(v, before[k]), k
     model(pts)
     assert not torch.equal(model.point_mlp[1].running_mean, before["point_mlp.1.running_mean"])
+
+
+def test_multistage_on_helios_s_equals_chunked_backward():
+    """The real network (BN, SALAD dropout): multistage gradients equal one chunked backward."""
+    from helios_lpr.model import build_model
+
+    rng = np.random.default_rng(0)
+    pts = []
+    for _ in range(4):  # small clouds (a few hundred voxels) keep this quick on CPU
+        xyz = rng.uniform([-0.3, -0.3, -0.02], [0.3, 0.3, 0.05], (400, 3)).astype(np.float32)
+        pts.append(torch.from_numpy(xyz))
+    ov = np.array([[1, 0.8, 0.3, 0], [0.8, 1, 0.2, 0], [0.3, 0.2, 1, 0.7], [0, 0, 0.7, 1]])
+    masks = masks_from_overlap(ov, np.arange(4))
+    loss_fn = build_loss(LossConfig(kind="helios"))
+    torch.manual_seed(0)
+    model = build_model("helios-s")
+    reference = build_model("helios-s")
+    reference.load_state_dict(model.state_dict())
+    model.train()
+    reference.train()
+    torch.manual_seed(3)
+    out = torch.cat([reference(pts[0:2]), reference(pts[2:4])])
+    ref_loss, _ = loss_fn(out, masks)
+    ref_loss.backward()
+    torch.manual_seed(3)
+    loss, _ = multistage_step(model, pts, loss_fn, masks, chunk_size=2)
+    assert loss.item() == pytest.approx(ref_loss.item(), abs=1e-6)
+    for (name, p), q in zip(model.named_parameters(), reference.parameters(), strict=True):
+        if q.grad is None:
+            assert p.grad is None or not p.grad.any(), name
+            continue
+        torch.testing.assert_close(p.grad, q.grad, atol=1e-5, rtol=1e-4, msg=name)

@@ -10,8 +10,7 @@ from helios_lpr.cli.app import app, fail
 
 
 def _load_model(spec: str, device: str):
-    """A checkpoint (file, or run folder with best/last.safetensors) or a registry name
-    (untrained)."""
+    """A checkpoint (file, or run folder with best/last.safetensors) or a model name."""
     path = Path(spec)
     if path.exists():
         if path.is_dir():
@@ -62,8 +61,7 @@ def describe_cmd(
     `load_scan(path, fmt)` (metres) and preprocessed as the benchmark does.
 
     Examples:\n
-      helios describe run/test/Roundabout01-Aeva/LiDAR/*.bin --model
-      runs/helios-s/best.safetensors\n
+      helios describe data/test/Roundabout01-Aeva/LiDAR/*.bin --model runs/helios-s\n
       helios describe scan.bin --fmt kitti --model helios --out kitti_desc.npz\n
       helios describe a.bin b.bin --fmt avia --model runs/latest --device cuda --batch-size 64
     """

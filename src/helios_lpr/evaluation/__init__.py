@@ -1,6 +1,7 @@
 """Evaluation under the HeLiPR benchmark protocol: faiss retrieval, Recall@N / PR, Table I, report.
 
-``evaluate`` and ``write_report`` load their modules on first use (nothing heavy at import time).
+``evaluate``, ``merge_results`` and ``write_report`` load their modules on first use (nothing heavy
+at import time). Details: docs/EVALUATION.md.
 """
 
 from __future__ import annotations
@@ -25,4 +26,11 @@ def write_report(*args: Any, **kwargs: Any) -> Any:
     return _write_report(*args, **kwargs)
 
 
-__all__ = ["evaluate", "write_report"]
+def merge_results(*args: Any, **kwargs: Any) -> EvaluationResult:
+    """See `helios_lpr.evaluation.protocol.merge_results` (several places -> one result)."""
+    from helios_lpr.evaluation.protocol import merge_results as _merge
+
+    return _merge(*args, **kwargs)
+
+
+__all__ = ["evaluate", "merge_results", "write_report"]

@@ -82,6 +82,8 @@ def pr_curve(top1_distance: np.ndarray, top1_correct: np.ndarray, has_true: np.n
         )
     if np.any(correct & ~has_true):
         raise ValueError("pr_curve: a query is marked correct without having a true neighbour")
+    if distance.size == 0:  # e.g. an intra pair whose queries all fall in the warm-up
+        return PRCurve(np.zeros(0), np.zeros(0), np.zeros(0))
     order = np.argsort(distance, kind="stable")
     d, c = distance[order], correct[order]
     tp = np.cumsum(c)

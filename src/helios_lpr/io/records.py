@@ -69,6 +69,11 @@ RECORD_DTYPES: dict[str, np.dtype] = {
 }
 
 ALIASES = {
+    # The names of the public contract (CONTRACT.md): raw HeLiPR records per sensor.
+    "helipr-ouster": "ouster",
+    "helipr-velodyne": "velodyne",
+    "helipr-avia": "avia",
+    "helipr-aeva": "aeva",
     "livox": "avia",
     "os2": "ouster",
     "vlp16": "velodyne",

@@ -2,8 +2,9 @@
 
 For each anchor with at least one positive and one negative, the hardest positive (largest distance)
 and the hardest negative (smallest distance) are mined on detached Euclidean distances; per triplet
-relu(d(a, p) - d(a, n) + margin), margin 0.2. With ``swap`` (MinkLoc3D's
-TripletMarginLoss(swap=True), which CASSPR inherits) the negative distance is min(d(a, n), d(p, n)).
+relu(d(a, p) - d(a, n) + margin), margin 0.2. With ``swap``
+(``TripletMarginLoss(swap=True)`` in MinkLoc3D, CASSPR and CrossLoc3D's ``losses/triplet_loss.py``)
+the negative distance is min(d(a, n), d(p, n)).
 The reduction averages the triplets with a non-zero loss (pytorch-metric-learning's
 AvgNonZeroReducer); embeddings are not normalised (``normalize_embeddings = False`` in the benchmark
 configs).

@@ -4,7 +4,7 @@ The reference works on tuples (query, 2 positives, 18 negatives, one "other" neg
 negative to every member of the tuple), with squared Euclidean distances and, as the benchmark runs
 it (lazy, hardest positive, margins 0.5 / 0.2, mean over queries):
 
-L = max_j [m1 + d(q, p_hard) - d(q, n_j)]_+ + max_j [m2 + d(q, p_hard) - d(n*, n_j)]_+
+    L = max_j [m1 + d(q, p_hard) - d(q, n_j)]_+ + max_j [m2 + d(q, p_hard) - d(n*, n_j)]_+
 
 with p_hard the farthest positive. Here the tuple comes from the batch masks: every batch element is
 a positive or negative of each anchor, and n* is drawn (seeded generator) among the anchor's

@@ -142,10 +142,10 @@ class SALAD(nn.Module):
         local = self.cluster_features(feats)  # (N, l), real voxels only
         scores = self.score(feats)  # (N, m)
         with _fp32_island(feats.device):
-            local_pad, mask = pad_by_batch(local.float(), batch, batch_size, 0.0)  # (B, N_max, l)
-            scores_pad, _ = pad_by_batch(
-                scores.float(), batch, batch_size, 0.0
-            )  # (B, N_max, m); 0 = finite
+            # one padding for both heads; zeros keep the padded scores finite
+            both = torch.cat([local.float(), scores.float()], dim=1)  # (N, l + m)
+            padded, mask = pad_by_batch(both, batch, batch_size, 0.0)  # (B, N_max, l + m)
+            local_pad, scores_pad = padded.split([self.cluster_dim, self.clusters], dim=2)
             b, n_max = mask.shape
             dust = self.dustbin.float().expand(b, 1, n_max)
             full = torch.cat([scores_pad.transpose(1, 2), dust], dim=1)  # (B, m + 1, N_max)
@@ -159,12 +159,10 @@ class SALAD(nn.Module):
         if self.token_features is not None:
             token = self.token_features(self.gem(feats, batch, batch_size))  # (B, e)
         with _fp32_island(feats.device):
-            v = torch.einsum(
-                "bnl,bmn->blm", local_pad, plan
-            )  # (B, l, m): V[j, k] = sum_n F[j, n] P[k, n]
-            v = F.normalize(v, dim=1).flatten(
-                1
-            )  # each cluster's l-vector unit; l-major: index j m + k
+            # V[j, k] = sum_n F[j, n] P[k, n]: (B, l, m)
+            v = torch.einsum("bnl,bmn->blm", local_pad, plan)
+            # each cluster's l-vector unit, flattened l-major: index j m + k
+            v = F.normalize(v, dim=1).flatten(1)
             if token is not None:
                 v = torch.cat([F.normalize(token.float(), dim=1), v], dim=1)  # (B, e + l m)
             return F.normalize(v, dim=1)

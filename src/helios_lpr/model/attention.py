@@ -60,16 +60,18 @@ class RelativePositionTables(nn.Module):
 class LocalSphericalAttention(nn.Module):
     """Half cubic, half local spherical window attention over the voxels of one level.
 
-    channels: C (a multiple of head_dim). level: number of strided convs before this module (0 at
-    stride 2), which sets the angle expansion. Windows are in metres on a grid of ``voxel_m`` voxels
-    (1 m for HeLiOS). mode: "local_expand" (paper: angles x expansion^level, r fixed), "local" (no
-    expansion), "full_radius" (SphereFormer-like wedges: the r window covers the whole range, angles
-    not expanded). relative_position: contextual RPE (query, key, value tables);
-    value_position=False drops the value table and lets `scaled_dot_product_attention` run.
-    cubic_scale_with_stride: cubic window x stride / 2, i.e. it keeps the voxel count it has at
-    stride 2 (ablation of NETWORK.md bug 5; off reproduces the paper). bucketing: "pow2" (default)
-    or "global" (every window padded to the largest; for comparisons). forward(x) -> (N, C) new
-    features (the caller decides whether they replace or add to x.feats).
+    channels: C, a multiple of head_dim (16): h = C / 16 heads, floor(h / 2) cubic, rest spherical.
+    level: strided convs before this module (0 at stride 2, 1 at stride 4, ...): sets the expansion.
+    Windows are given in metres on a grid of ``voxel_m`` voxels (1 m for HeLiOS).
+    mode: "local_expand" (paper: angles x expansion^level, r fixed), "local" (no expansion),
+        "full_radius" (SphereFormer-like wedges: the r window covers the whole range; angles not
+        expanded, as the paper's "S.T. w/ r_f" row). "none" is the caller's (no module).
+    relative_position: contextual RPE with query, key and value tables; value_position=False drops
+        the value table, which lets `scaled_dot_product_attention` run.
+    cubic_scale_with_stride: cubic window x stride / 2, keeping the voxel count it has at stride 2
+        (ablation of NETWORK.md bug 5; off reproduces the paper).
+    bucketing: "pow2" (default) or "global" (every window padded to the largest; for comparisons).
+    forward(x) -> (N, C) new features, fp32 (the caller decides whether they replace or add).
     """
 
     def __init__(
@@ -100,6 +102,10 @@ class LocalSphericalAttention(nn.Module):
             )
         if level < 0:
             raise ValueError(f"LocalSphericalAttention: level must be >= 0, got {level}")
+        if bucketing not in ("pow2", "global"):
+            raise ValueError(
+                f"LocalSphericalAttention: bucketing {bucketing!r} not in (pow2, global)"
+            )
         self.channels, self.level, self.head_dim = channels, level, head_dim
         heads = channels // head_dim
         self.cubic_heads = heads // 2  # odd counts give the extra head to the spherical branch
@@ -204,9 +210,8 @@ def window_attention(
     parts = []
     for bucket, (start, stop) in zip(plan.buckets, plan.spans, strict=True):
         w, s = bucket.tokens.shape
-        block = (
-            gathered[start:stop].reshape(w, s, 3, h, d).permute(2, 0, 3, 1, 4)
-        )  # (3, W, h, S, d)
+        block = gathered[start:stop].reshape(w, s, 3, h, d)  # (W, S, 3, h, d)
+        block = block.permute(2, 0, 3, 1, 4)  # (3, W, h, S, d)
         q, k, v = block[0] * scale, block[1], block[2]
         if s == 1:
             out = _singleton_windows(q, k, v, bucket, flat)  # (W, h, 1, d)
@@ -243,15 +248,12 @@ def _bucket_attention(
     q: Tensor, k: Tensor, v: Tensor, bucket: WindowBucket, flat: tuple[Tensor, ...] | None
 ) -> Tensor:
     """Padded attention over a bucket of windows: (W, h, S, d) q, k, v -> (W, h, S, d)."""
-    qb, kb, vb = q, k, v
     key_mask = bucket.valid[:, None, None, :]  # (W, 1, 1, S); every window has a real key
     if flat is None:
-        out = F.scaled_dot_product_attention(qb, kb, vb, attn_mask=key_mask, scale=1.0)
-        return out
-
-    if qb.shape[2] <= DIRECT_RPE_MAX_WINDOW:
-        return _small_windows_rpe(qb, kb, vb, key_mask, bucket.rpe, flat)
-    return _large_windows_rpe(qb, kb, vb, key_mask, bucket.rpe, flat)
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask, scale=1.0)
+    if q.shape[2] <= DIRECT_RPE_MAX_WINDOW:
+        return _small_windows_rpe(q, k, v, key_mask, bucket.rpe, flat)
+    return _large_windows_rpe(q, k, v, key_mask, bucket.rpe, flat)
 
 
 def _softmax(scores: Tensor) -> Tensor:

@@ -1,24 +1,20 @@
 """MinkLoc3Dv2's feature pyramid (MinkFPN) with HeLiOS's attention blocks (NETWORK.md 2, 12).
 
 Bottom-up: stem conv k5 -> 64 at stride 1, then per level a k2 s2 conv + BN + ReLU and one residual
-block;
-planes (64, 128, 64, 32) at strides 2, 4, 8, 16. Top-down: 1x1 conv of the last level to 256, then
-per
-top-down level a k2 s2 transposed conv onto the existing finer voxels plus a 1x1 lateral conv of
-that
-level's block output. Output: 256 channels at stride 4.
+block; planes (64, 128, 64, 32) at strides 2, 4, 8, 16. Top-down: 1x1 conv of the last level to 256,
+then per top-down level a k2 s2 transposed conv onto the existing finer voxels plus a 1x1 lateral
+conv of that level's block output. Output: 256 channels at stride 4.
 
 Block kinds:
 - ``"sphereformer"`` (HeLiOS): conv3-BN-ReLU-conv3-BN, then the local spherical attention whose
-output
-  *replaces* the features, + shortcut, ReLU; the laterals go through attention as well (6 places).
+  output *replaces* the features, + shortcut, ReLU; the laterals go through attention as well (6
+  places).
 - ``"eca"`` (MinkLoc3Dv2): the same block with ECA channel attention in place of the window
-attention, and
-  plain laterals.
+  attention, and plain laterals.
 
 ``attention`` selects the window attention (the paper's ablation): ``"none"`` (blocks without
-attention),
-``"full-radius"``, ``"local"`` (no expansion across strides) or ``"local+expansion"`` (HeLiOS).
+attention), ``"full-radius"``, ``"local"`` (no expansion across strides) or ``"local+expansion"``
+(HeLiOS).
 """
 
 from __future__ import annotations
@@ -47,8 +43,7 @@ _ALIASES = {"full_radius": "full-radius", "local_expand": "local+expansion"}
 
 
 def canonical_attention_mode(mode: str) -> str:
-    """One of ATTENTION_MODES (accepts the attention module's spellings "full_radius",
-    "local_expand")."""
+    """One of ATTENTION_MODES (also the attention module's "full_radius", "local_expand")."""
     mode = _ALIASES.get(mode, mode)
     if mode not in ATTENTION_MODES:
         raise ValueError(f"unknown attention mode {mode!r}; choose one of {ATTENTION_MODES}")
@@ -116,8 +111,7 @@ class ResidualBlock(nn.Module):
 
 
 class MinkFPN(nn.Module):
-    """Sparse feature pyramid: stride-1 voxels with ``in_channels`` -> ``out_channels`` at stride
-    4."""
+    """Sparse feature pyramid: stride-1 voxels, ``in_channels`` -> ``out_channels`` at stride 4."""
 
     def __init__(
         self,

@@ -1,5 +1,4 @@
-"""Descriptors for clouds in metres: benchmark preprocessing, then the model in eval mode without
-grad."""
+"""Descriptors for clouds in metres: benchmark preprocessing, then the model in eval mode."""
 
 from __future__ import annotations
 
@@ -21,9 +20,8 @@ def to_model_input(
     """(N, 3|4) metres -> (M, 3) float32 benchmark units.
 
     With ``preprocess`` the benchmark steps run (crop 100 m, 8192 points, / 100), except for scans
-    that
-    already are 8192 points within 100 m (benchmark files): downsampling them again would change
-    them.
+    that already are 8192 points within 100 m (benchmark files): downsampling them again would
+    change them.
     """
     points = np.asarray(scan_m)
     if points.ndim != 2 or points.shape[1] not in (3, 4):
@@ -64,11 +62,9 @@ def describe(
     """(B,) clouds (N_i, 3|4) in metres, sensor frame -> (B, D) float32 descriptors.
 
     The model runs in eval mode under ``torch.inference_mode`` (its training flag is restored
-    after);
-    ``rng`` draws the padding points of short clouds (default: seed 0, so reruns are identical).
-    ``sources`` (file names) only improve error messages. A scan's descriptor does not depend on
-    the other
-    scans of its batch.
+    after); ``rng`` draws the padding points of short clouds (default: seed 0, so reruns are
+    identical). ``sources`` (file names) only improve error messages. A scan's descriptor does not
+    depend on the other scans of its batch.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")

@@ -1,5 +1,4 @@
-"""HeLiOS: quantise -> sparse FPN with local spherical attention -> SALAD (+ GeM token) ->
-descriptor."""
+"""HeLiOS: quantise -> sparse FPN with local spherical attention -> SALAD (+ GeM token)."""
 
 from __future__ import annotations
 
@@ -16,8 +15,8 @@ class HeliosNet(nn.Module):
     """Place-recognition network on benchmark-unit clouds.
 
     ``forward(points)``: (B,) list of (N_i, 3|4) float32 tensors in /100 units -> (B,
+    descriptor_dim). ``aggregator`` maps (N, C) stride-4 features, (N,) scan index and B to (B,
     descriptor_dim).
-    ``aggregator`` maps (N, C) stride-4 features, (N,) scan index and B to (B, descriptor_dim).
     """
 
     def __init__(
@@ -49,8 +48,7 @@ class HeliosNet(nn.Module):
 def build_salad(
     channels: int, num_clusters: int, cluster_dim: int, token_dim: int, **kwargs: Any
 ) -> nn.Module:
-    """SALAD with a GeM + MLP global token when ``token_dim`` > 0 (e = 0: no token, no GeM
-    built)."""
+    """SALAD with a GeM + MLP global token when ``token_dim`` > 0 (e = 0: neither is built)."""
     from helios_lpr.model.aggregation import SALAD
 
     return SALAD(
@@ -76,8 +74,7 @@ def build_helios(
     attention_kwargs: dict[str, Any] | None = None,
     aggregation_kwargs: dict[str, Any] | None = None,
 ) -> HeliosNet:
-    """HeLiOS with SALAD (m = num_clusters, l = cluster_dim, e = token_dim) -> m l + e
-    dimensions."""
+    """HeLiOS with SALAD (m = num_clusters, l = cluster_dim, e = token_dim) -> m l + e dims."""
     backbone = MinkFPN(
         in_channels=1,
         out_channels=feature_size,

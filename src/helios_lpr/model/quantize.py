@@ -16,11 +16,9 @@ def quantize(
     """(B,) list of (N_i, >=3) float clouds in /100 units -> stride-1 SparseTensor with feature 1.
 
     Voxel = floor(xyz / step); duplicate voxels of a scan are merged. All-zero points are dropped
-    first:
-    augmentation "removes" points by zeroing them, which would otherwise occupy the origin voxel
-    (NETWORK.md bug 7). Rows come out sorted by (batch, x, y, z), so the result does not depend on
-    the
-    point order or on the other scans of the batch.
+    first: augmentation "removes" points by zeroing them, which would otherwise occupy the origin
+    voxel (NETWORK.md bug 7). Rows come out sorted by (batch, x, y, z), so the result does not
+    depend on the point order or on the other scans of the batch.
     """
     if len(points) == 0:
         raise ValueError("quantize needs at least one scan")

@@ -1,9 +1,7 @@
-"""Model registry: one explicit dict from name to constructor (timm-style, no import-time
-discovery).
+"""Model registry: one explicit dict from name to constructor (timm-style, no discovery).
 
 Constructors are referenced lazily (module path + function name) so that listing models imports
-nothing
-heavy. Add a model by adding one line to ``MODELS``.
+nothing heavy. Add a model by adding one line to ``MODELS``.
 """
 
 from __future__ import annotations

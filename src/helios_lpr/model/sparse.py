@@ -2,24 +2,21 @@
 
 Coordinates are linearised into int64 keys with fixed bit fields (batch | x | y | z), so a neighbour
 query is one addition and one ``searchsorted`` over the sorted keys. Every convolution is described
-by a
-neighbour table ``nbr`` of shape (N_out, K): ``nbr[i, k]`` is the input row feeding output row i
-through
-kernel offset k, or N_in (a zero row) when that neighbour is empty. Tables are cached per (kind,
-kernel,
-stride) in ``SparseTensor.cache``, which all tensors sharing the same coordinates share.
+by a neighbour table ``nbr`` of shape (N_out, K): ``nbr[i, k]`` is the input row feeding output row
+i through kernel offset k, or N_in (a zero row) when that neighbour is empty. Tables are cached per
+(kind, kernel, stride) in ``SparseTensor.cache``, which all tensors sharing the same coordinates
+share.
 
 Algorithms that evaluate a table (``SparseConv.algorithm``):
 - ``"gemm"``: gather the dense (N_out, K * C_in) neighbour matrix (zeros for empty neighbours) and
-do one
-  GEMM; fastest when that matrix is small (the stem on 1 channel, coarse levels);
+  do one GEMM; fastest when that matrix is small (the stem on 1 channel, coarse levels);
 - ``"grouped"``: only the existing pairs, sorted by offset: one gather, one mm per offset on
-contiguous
-  slices, one ``index_add_``; fastest on the fine levels where 60-80 % of the neighbours are empty;
+  contiguous slices, one ``index_add_``; fastest on the fine levels where 60-80 % of the neighbours
+  are empty;
 - ``"auto"`` (default): "gemm" or "grouped" by size;
 - ``"naive"``: the reference, one gather + mm + ``index_add`` per kernel offset in plain autograd.
-"gemm" and "grouped" are custom autograd functions that recompute the gather in backward instead of
-storing it. ``benchmarks/inference.py`` measures them against "naive" in the same run.
+  "gemm" and "grouped" are custom autograd functions that recompute the gather in backward instead
+  of storing it. ``benchmarks/inference.py`` measures them against "naive" in the same run.
 """
 
 from __future__ import annotations
@@ -36,14 +33,13 @@ _AXIS_BITS = 16
 _AXIS_OFFSET = 1 << (_AXIS_BITS - 1)
 _MAX_BATCH = 1 << 15
 # Coordinates must stay this far inside the key field so neighbour offsets (|delta| <= 2 x 16 x 2)
-# never
-# carry into the next field.
+# never carry into the next field.
 _COORD_LIMIT = _AXIS_OFFSET - 1024
 
 ALGORITHMS = ("auto", "gemm", "grouped", "naive")
 # "auto" uses one dense GEMM for few input channels (the k5 stem on the constant feature) or dense
-# tables
-# (most neighbours present) and the grouped pairs elsewhere; measured with benchmarks/inference.py.
+# tables (most neighbours present) and the grouped pairs elsewhere; measured with
+# benchmarks/inference.py.
 _AUTO_GEMM_MAX_CHANNELS = 4
 _AUTO_GEMM_MIN_DENSITY = 0.6
 
@@ -139,8 +135,7 @@ def _lookup(x: SparseTensor, query_keys: torch.Tensor) -> torch.Tensor:
 
 
 def cube_offsets(kernel_size: int) -> torch.Tensor:
-    """(k^3, 3) int64 offsets in {-(k-1)/2 .. (k-1)/2}^3, x-major (index ((dx+r) k + (dy+r)) k +
-    dz+r)."""
+    """(k^3, 3) int64 offsets in {-(k-1)/2 .. (k-1)/2}^3, x-major: ((dx+r) k + (dy+r)) k + dz+r."""
     if kernel_size % 2 != 1:
         raise ValueError(f"submanifold kernels must be odd, got {kernel_size}")
     r = kernel_size // 2
@@ -150,14 +145,12 @@ def cube_offsets(kernel_size: int) -> torch.Tensor:
 
 
 # A dense lookup grid over the batch's bounding box replaces the sorted-key search when it has at
-# most
-# this many cells (int32, 32 MB): one gather per query instead of a binary search.
+# most this many cells (int32, 32 MB): one gather per query instead of a binary search.
 _DENSE_GRID_MAX_CELLS = 1 << 23
 
 
 def _dense_grid_neighbours(x: SparseTensor, offsets: torch.Tensor) -> torch.Tensor | None:
-    """(N, K) rows at coord + offset through a dense grid, or None when the grid would be too
-    large."""
+    """(N, K) rows at coord + offset through a dense grid, or None if the grid is too large."""
     reach = int(offsets.abs().max())
     xyz = x.coords[:, 1:]
     low = xyz.min(dim=0).values - reach  # multiples of the stride, like every coordinate
@@ -174,14 +167,12 @@ def _dense_grid_neighbours(x: SparseTensor, offsets: torch.Tensor) -> torch.Tens
     grid[linear] = torch.arange(n, dtype=torch.int32, device=x.coords.device)
     step = offsets // x.stride  # (K, 3)
     delta = (step[:, 0] * dims[1] + step[:, 1]) * dims[2] + step[:, 2]  # (K,) linear offsets
-    return grid[linear[:, None] + delta[None, :]].to(
-        torch.int64
-    )  # (N, K); padding keeps it in-slab
+    query = (linear[:, None] + delta[None, :]).view(-1)  # (N K,); the padding keeps it in-slab
+    return grid.index_select(0, query).view(n, -1).to(torch.int64)  # (N, K)
 
 
 def submanifold_map(x: SparseTensor, kernel_size: int) -> torch.Tensor:
-    """(N, k^3) neighbour table of a stride-preserving conv: input row at coord_i + delta x
-    stride."""
+    """(N, k^3) neighbour table of a stride-1 conv: input row at coord_i + delta x stride."""
     name = f"subm{kernel_size}"
     if name not in x.cache:
         offsets = cube_offsets(kernel_size).to(x.coords.device) * x.stride  # (K, 3)
@@ -205,8 +196,7 @@ class DownMap:
 
 
 def down_map(x: SparseTensor) -> DownMap:
-    """Parents floor(c / 2s) x 2s of x's voxels (floor, not truncation, for negative c), cached on
-    x."""
+    """Parents floor(c / 2s) x 2s of x's voxels (floor, not truncation), cached on x."""
     if "down" not in x.cache:
         s = x.stride
         parent_xyz = torch.div(x.coords[:, 1:], 2 * s, rounding_mode="floor") * (2 * s)  # (N, 3)
@@ -224,8 +214,7 @@ def down_map(x: SparseTensor) -> DownMap:
 
 
 def up_map(coarse: SparseTensor, fine: SparseTensor) -> torch.Tensor:
-    """(N_fine, 8) table of the transposed conv: row i holds the parent of fine voxel i at its
-    offset."""
+    """(N_fine, 8) table of the transposed conv: row i has fine voxel i's parent at its offset."""
     parent, offset = _parents_in(coarse, fine)
     n_coarse = coarse.coords.shape[0]
     nbr = torch.full((fine.coords.shape[0], 8), n_coarse, dtype=torch.int64, device=parent.device)
@@ -313,8 +302,8 @@ class _GroupedPairs(torch.autograd.Function):
     scatter-add.
 
     Pairs are sorted by kernel offset (``counts[k]`` pairs each), so each offset's rows are a
-    contiguous
-    slice of the gathered matrix. The gather is recomputed in backward instead of being stored.
+    contiguous slice of the gathered matrix. The gather is recomputed in backward instead of being
+    stored.
     """
 
     @staticmethod
@@ -356,8 +345,8 @@ class _GroupedPairs(torch.autograd.Function):
 
 
 def _pairs(nbr: torch.Tensor, n_in: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
-    """(N_out, K) table -> (input rows, output rows) of the existing pairs sorted by offset, counts
-    per offset."""
+    """(N_out, K) table -> (input rows, output rows) of the existing pairs sorted by offset, and the
+    pair count of each offset."""
     valid_t = (nbr < n_in).t()  # (K, N_out)
     offset, out_rows = valid_t.nonzero(
         as_tuple=True
@@ -418,8 +407,7 @@ class SparseConv(nn.Module):
     """Sparse 3-D convolution without bias.
 
     kernel_size odd, stride 1: submanifold (output on the input voxels). kernel_size 2, stride 2:
-    strided
-    conv onto the parent voxels floor(c / 2s) x 2s. kernel_size 1: per-voxel linear map.
+    strided conv onto the parent voxels floor(c / 2s) x 2s. kernel_size 1: per-voxel linear map.
     """
 
     def __init__(
@@ -463,10 +451,11 @@ class SparseConv(nn.Module):
         return SparseTensor(dmap.parent_coords, feats, 2 * x.stride, x.batch_size)
 
     def _pairs(self, x: SparseTensor, name: str, nbr: torch.Tensor):
-        """The table as offset-sorted pairs (cached next to it) when the grouped algorithm may
-        run."""
+        """The table as offset-sorted pairs (cached) when the grouped algorithm may run."""
         if self.algorithm not in ("auto", "grouped"):
             return None
+        if self.algorithm == "auto" and self.in_channels <= _AUTO_GEMM_MAX_CHANNELS:
+            return None  # "auto" takes the dense GEMM here and needs no pairs
         if f"{name}_pairs" not in x.cache:
             x.cache[f"{name}_pairs"] = _pairs(nbr, x.coords.shape[0])
         return x.cache[f"{name}_pairs"]
@@ -482,8 +471,8 @@ class SparseConvTranspose(nn.Module):
     """k2 s2 transposed conv from stride 2s back onto the existing voxels of a stride-s tensor.
 
     Every fine voxel receives its parent's features through the weight of its offset (ME's
-    transposed conv
-    with ``expand_coordinates=False``), so the sums are exact and no new voxels appear.
+    transposed conv with ``expand_coordinates=False``), so the sums are exact and no new voxels
+    appear.
     """
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
@@ -531,8 +520,7 @@ def segment_mean(feats: torch.Tensor, batch: torch.Tensor, batch_size: int) -> t
 
 
 def eca_kernel_size(channels: int, gamma: float = 2.0, beta: float = 1.0) -> int:
-    """ECA-Net's adaptive kernel: floor((log2 C + b) / gamma), made odd (3 for 32/64 ch., 5 for
-    128)."""
+    """ECA-Net's adaptive kernel: floor((log2 C + b) / gamma), odd (3 for 32/64, 5 for 128)."""
     t = int(abs((math.log2(channels) + beta) / gamma))
     return t if t % 2 else t + 1
 

@@ -2,16 +2,13 @@
 path.
 
 Used when ``SparseConv.algorithm == "spconv"`` (``set_conv_algorithm(model, "spconv")``). spconv is
-imported
-lazily and only here; CPU installs never need it (``pip install helios-lpr[gpu]`` adds it).
+imported lazily and only here; CPU installs never need it (``pip install helios-lpr[gpu]`` adds it).
 
 Conventions mapped onto spconv's: indices are int32 [batch, x, y, z] shifted to be non-negative by a
 multiple of 2 x stride (so k2 s2 parents stay aligned at floor(c / 2s) x 2s) and divided by the
-stride;
-spconv 2.x keeps weights as (C_out, k, k, k, C_in) and correlates like dense ``conv3d``, so our (K,
-C_in,
-C_out) weight with x-major offsets is a reshape + permute. Output rows of strided convs come back in
-spconv's order and are matched to our sorted parent coordinates by key.
+stride; spconv 2.x keeps weights as (C_out, k, k, k, C_in) and correlates like dense ``conv3d``, so
+our (K, C_in, C_out) weight with x-major offsets is a reshape + permute. Output rows of strided
+convs come back in spconv's order and are matched to our sorted parent coordinates by key.
 """
 
 from __future__ import annotations
@@ -82,8 +79,7 @@ def conv_forward(conv, x: SparseTensor) -> SparseTensor:
 
 
 def _functional(layer, tensor, weight: torch.Tensor):
-    """Run a spconv layer with our weight (kept in the autograd graph) instead of its own
-    parameter."""
+    """Run a spconv layer with our weight (in the autograd graph) instead of its own."""
     own = layer.weight
     del layer.weight
     layer.weight = weight  # a plain tensor attribute: gradients flow back to SparseConv.weight

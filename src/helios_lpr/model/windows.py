@@ -155,28 +155,35 @@ def group_windows(key: Tensor, coords: Tensor, bucketing: Bucketing = "pow2") ->
             f"helios_lpr.model.windows: unknown bucketing {bucketing!r} (pow2 | global)"
         )
 
-    buckets: list[WindowBucket] = []
+    # Layout: buckets by ascending capacity, windows by id inside a bucket, S slots per window; one
+    # flat position per token, computed for all buckets at once.
+    caps, bucket_of_window = torch.unique(capacity, sorted=True, return_inverse=True)
+    windows_per_bucket = torch.bincount(bucket_of_window, minlength=caps.shape[0])
+    by_bucket = torch.argsort(bucket_of_window, stable=True)  # windows in (bucket, id) order
+    first_window = torch.cumsum(windows_per_bucket, 0) - windows_per_bucket
     rank = torch.empty_like(counts)
-    for s in torch.unique(capacity).tolist():
-        windows = torch.nonzero(capacity == s).squeeze(1)  # (W,)
-        rank[windows] = torch.arange(windows.shape[0], device=device)
-        member = capacity[window_of_sorted] == s
-        rows, cols = rank[window_of_sorted[member]], slot[member]
-        # (W, S) token rows, padded slots repeat the window's first token
-        tokens = order[start[windows]].unsqueeze(1).repeat(1, s)
-        tokens[rows, cols] = order[member]
-        valid = torch.zeros(windows.shape[0], s, dtype=torch.bool, device=device)
-        valid[rows, cols] = True
-        buckets.append(WindowBucket(tokens, valid))
+    rank[by_bucket] = (
+        torch.arange(counts.shape[0], device=device) - first_window[bucket_of_window[by_bucket]]
+    )
+    slots_per_bucket = windows_per_bucket * caps
+    bucket_offset = torch.cumsum(slots_per_bucket, 0) - slots_per_bucket
+    window_offset = bucket_offset[bucket_of_window] + rank * capacity  # first slot of each window
+    position = window_offset[window_of_sorted] + slot  # (N,) flat slot of each sorted token
+    # padded slots repeat the window's first token (finite values, masked as keys)
+    flat_tokens = torch.repeat_interleave(order[start[by_bucket]], capacity[by_bucket])
+    flat_tokens[position] = order
+    flat_valid = torch.zeros(flat_tokens.shape[0], dtype=torch.bool, device=device)
+    flat_valid[position] = True
+    gather_back = torch.empty(n, dtype=torch.int64, device=device)
+    gather_back[order] = position
 
-    spans, gather_back, offset = [], torch.empty(n, dtype=torch.int64, device=device), 0
-    for bucket in buckets:
-        size = bucket.tokens.numel()
-        valid = bucket.valid.reshape(-1)
-        gather_back[bucket.tokens.reshape(-1)[valid]] = offset + torch.nonzero(valid).squeeze(1)
-        spans.append((offset, offset + size))
-        offset += size
-    flat_tokens = torch.cat([b.tokens.reshape(-1) for b in buckets])
+    buckets, spans, offset = [], [], 0
+    for s, w in zip(caps.tolist(), windows_per_bucket.tolist(), strict=True):
+        span = (offset, offset + s * w)
+        tokens = flat_tokens[span[0] : span[1]].view(w, s)  # (W, S)
+        buckets.append(WindowBucket(tokens, flat_valid[span[0] : span[1]].view(w, s)))
+        spans.append(span)
+        offset = span[1]
     return WindowPlan(buckets, flat_tokens, spans, gather_back, counts, coords)
 
 
@@ -243,16 +250,14 @@ class SphericalWindows:
 
     def add_rpe(self, plan: WindowPlan) -> None:
         sph = plan.positions if plan.positions is not None else spherical_coords(plan.coords[:, 1:])
-        quant = rpe_quant(
-            sph[:, :2], (self.theta_deg, self.beta_deg)
-        )  # angles: bins inside the window
+        # angles: bins inside the window; r: exponential bins of the pair's difference
+        quant = rpe_quant(sph[:, :2], (self.theta_deg, self.beta_deg))
         r = sph[:, 2]
         for bucket in plan.buckets:
             angular = _separable_rpe(quant, bucket.tokens)  # (W, S, S, 2)
             rt = r[bucket.tokens]  # (W, S)
-            radial = radial_rpe_index(
-                rt.unsqueeze(2) - rt.unsqueeze(1), self.radial_step
-            )  # (W, S, S)
+            dr = rt.unsqueeze(2) - rt.unsqueeze(1)  # (W, S, S) query minus key
+            radial = radial_rpe_index(dr, self.radial_step)
             rpe = torch.cat([angular, radial.unsqueeze(-1)], dim=-1)  # (W, S, S, 3)
             bucket.rpe = _flatten_rows(rpe, SPHERICAL_TABLE_ROWS)
 

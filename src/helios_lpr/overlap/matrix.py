@@ -6,7 +6,7 @@ Steps (the cost grows with the number of pairs inside the gate, not with N^2):
   2. every scan is read, moved to the world frame and voxelised once;
   3. for each scan t (the "destination"): one KD-tree over its centroids, built once, and one
      vectorised query with the centroids of all its candidate partners; an occupancy grid of t
-     (cells tau / 3 wide) settles most points first: a centroid in a nearby cell is a sure match,
+     (cells tau / 4 wide) settles most points first: a centroid in a nearby cell is a sure match,
      none within reach a sure miss (exact cell-distance bounds); the rest go to the KD-tree;
      this gives the counts m(s -> t) for all partners s at once;
   4. Eq. 3 per pair from m(s -> t), m(t -> s) and the voxelised sizes, written to (s, t), (t, s).
@@ -160,7 +160,7 @@ class _Clouds:
     points[start[s]:start[s+1]]."""
 
     points: np.ndarray  # (P, 3) float64 centroids, each scan's sorted by cell x
-    cells: np.ndarray  # (P, 3) int32 cell of each centroid, cells tau / 3 wide (pre-filter)
+    cells: np.ndarray  # (P, 3) int32 cell of each centroid, cells tau / 4 wide (pre-filter)
     start: np.ndarray  # (N + 1,) int64
     sizes: np.ndarray  # (N,) int64 voxelised counts
     xkey: np.ndarray  # (P,) int64 scan << 32 | cell x: ascending, to cut x ranges by bisection

@@ -31,6 +31,7 @@ File format (``PairIndex.save``; ``np.load(allow_pickle=False)``), ``helios-pair
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -256,7 +257,14 @@ def _check_thresholds(positive_overlap: float, negative_overlap: float) -> None:
         )
 
 
-def _assign_overlaps(split_root, places, locations, overlaps, load_overlap, progress):
+def _assign_overlaps(
+    split_root: Path,
+    places: list[str],
+    locations: dict[str, Location],
+    overlaps: list[str | Path | OverlapMatrix] | None,
+    load_overlap: Callable[..., OverlapMatrix],
+    progress: bool,
+) -> dict[str, tuple[OverlapMatrix, str]]:
     """{place: (OverlapMatrix, where)} from explicit files/objects or the default file names."""
     if overlaps is None:
         overlaps = [split_root / f"overlap_{p}.npz" for p in places]

@@ -62,7 +62,7 @@ def posed_scans(
         path = session_path(world.roads, s, n * spacing_m + 10.0, rng, first)
         first = path if first is None else first
         route = make_route(world, path, rng, max_length_m=n * spacing_m + 5.0)
-        ws = make_session(world, s, rng)
+        ws = make_session(world, s, rng, route.positions_m[:, :2])
         keys = select_keyframes(route.positions_m[:, :2], spacing_m)[:n]
         for frame in keys:
             for name in sensors:

@@ -98,7 +98,9 @@ def write_place(
     spec = plan.spec
     folders: dict[str, int] = {}
     for s, (route, keys) in enumerate(zip(plan.routes, plan.keyframes, strict=True)):
-        session = make_session(plan.world, s, stream(seed, place_index, "session", s))
+        session = make_session(
+            plan.world, s, stream(seed, place_index, "session", s), route.positions_m[:, :2]
+        )
         stamps = BASE_STAMP_NS + (place_index * 40 + s) * DAY_NS + keys.astype(np.int64) * FRAME_NS
         scans: dict[str, list[np.ndarray]] = {name: [] for name in sensors}
         poses: dict[str, list[np.ndarray]] = {name: [] for name in sensors}
@@ -172,15 +174,21 @@ def simulate(
     raw = spec.write_raw if write_raw is None else write_raw
     entries: dict[str, dict] = {}
     if workers <= 1:
-        plans = [plan_place(p, i, seed, spec.keyframe_m) for i, p in enumerate(spec.places)]
-        total = sum(len(k) for plan in plans for k in plan.keyframes) * len(spec.sensors)
+        # One place at a time (worlds of the paper preset are large); the bar total is an estimate
+        # from the route lengths, corrected at the end.
+        total = len(spec.sensors) * sum(
+            p.sessions * (int(p.route_m / spec.keyframe_m) + 1) for p in spec.places
+        )
         with tqdm(
             total=total, desc=f"simulate {spec.name}", unit="scan", disable=not progress
         ) as bar:
-            for i, plan in enumerate(plans):
-                entries[plan.spec.name] = write_place(
+            for i, place in enumerate(spec.places):
+                plan = plan_place(place, i, seed, spec.keyframe_m)
+                entries[place.name] = write_place(
                     plan, i, seed, root, spec.sensors, bar.update, raw, spec.voxel_search
                 )
+            bar.total = bar.n
+            bar.refresh()
     else:
         jobs = [
             (p, i, seed, str(root), spec.sensors, spec.keyframe_m, raw, spec.voxel_search)

@@ -39,7 +39,9 @@ def render_preview(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = [_trajectory_map(plt, plan, out / "trajectories.png", dpi)]
-    session = make_session(plan.world, 0, stream(seed, index, "session", 0))
+    session = make_session(
+        plan.world, 0, stream(seed, index, "session", 0), plan.routes[0].positions_m[:, :2]
+    )
     keys = plan.keyframes[0]
     k = len(keys) // 2
     frame = int(keys[k])

@@ -38,11 +38,24 @@ class WorldSession:
         return self.world.terrain
 
 
-def make_session(world: World, index: int, rng: np.random.Generator) -> WorldSession:
-    """Static world + this session's parked cars, foliage and building changes, ready to ray
-    cast."""
+EGO_CLEARANCE_M = 2.6  # parking slot centre to the route: car half width + ego half width + margin
+
+
+def make_session(
+    world: World, index: int, rng: np.random.Generator, route_xy_m: np.ndarray | None = None
+) -> WorldSession:
+    """Static world + this session's parked cars, foliage and building changes, ready to ray cast.
+
+    route_xy_m: (T, 2) positions the vehicle drives this session; slots closer than EGO_CLEARANCE_M
+    stay empty (nobody parks where we drive, e.g. on narrow streets or at a dead-end turn).
+    """
     mb = MeshBuilder(rng)
     occupied = rng.random(len(world.parking)) < rng.uniform(0.45, 0.75)
+    if route_xy_m is not None and len(world.parking) and len(route_xy_m):
+        from scipy.spatial import cKDTree
+
+        gap, _ = cKDTree(np.asarray(route_xy_m)[:, :2]).query(world.parking[:, :2])
+        occupied &= gap >= EGO_CLEARANCE_M
     for (x, y, z, yaw), used in zip(world.parking, occupied, strict=True):
         if used:
             for v, f in car_arrays(

@@ -602,15 +602,22 @@ def building_mesh(
 
     style = rng.integers(4)
     front = -depth_m / 2  # v of the street facade
+    # Draw every choice first (fixed order), then build: all volumes stay inside the lot.
+    top = int(rng.integers(1, 3)) if style == 2 and n_floors >= 4 else 0  # set-back top storeys
+    l_shape = rng.random() < 0.3
+    wing_w = width_m * rng.uniform(0.3, 0.5) if l_shape else 0.0
+    sign = rng.choice([-1.0, 1.0]) if l_shape else 1.0
+    d_main = depth_m * 0.55 if l_shape else depth_m  # an L: front range + a wing along one side
+    v_main = front + d_main / 2
     if style == 1 and n_floors >= 3:  # arcade: recessed ground floor behind columns
-        g = xy(0.0, 1.5)
+        g = xy(0.0, v_main + 1.5)
         mb.box(
-            [g[0], g[1], z0 + storey / 2], [width_m, depth_m - 3.0, storey], yaw, Material.BUILDING
+            [g[0], g[1], z0 + storey / 2], [width_m, d_main - 3.0, storey], yaw, Material.BUILDING
         )
-        u = xy(0.0, 0.0)
+        u = xy(0.0, v_main)
         mb.box(
             [u[0], u[1], z0 + storey + (height - storey) / 2],
-            [width_m, depth_m, height - storey],
+            [width_m, d_main, height - storey],
             yaw,
             Material.BUILDING,
         )
@@ -618,22 +625,22 @@ def building_mesh(
             col = xy(k, front + 0.3)
             mb.box([col[0], col[1], z0 + storey / 2], [0.5, 0.5, storey], yaw, Material.CONCRETE)
     else:
-        m = xy(0.0, 0.0)
-        mb.box([m[0], m[1], z0 + height / 2], [width_m, depth_m, height], yaw, Material.BUILDING)
-    if style == 2 and n_floors >= 4:  # set-back top storeys
-        top = rng.integers(1, 3)
-        t = xy(0.0, 1.5)
+        m = xy(0.0, v_main)
+        mb.box([m[0], m[1], z0 + height / 2], [width_m, d_main, height], yaw, Material.BUILDING)
+    if top:
+        t = xy(0.0, v_main + 1.5)
         mb.box(
             [t[0], t[1], z0 + height + top * storey / 2],
-            [width_m * 0.8, depth_m - 3.0, top * storey],
+            [width_m * 0.8, d_main - 3.0, top * storey],
             yaw,
             Material.BUILDING,
         )
-    if rng.random() < 0.3:  # L-shaped wing towards the back
-        wing_w = width_m * rng.uniform(0.3, 0.5)
-        sign = rng.choice([-1.0, 1.0])
-        w = xy(sign * (width_m - wing_w) / 2, depth_m / 2 + 4.0)
-        mb.box([w[0], w[1], z0 + height * 0.4], [wing_w, 8.0, height * 0.8], yaw, Material.BUILDING)
+    if l_shape:  # the wing fills the back of the lot on one side, a little lower
+        wing_d = depth_m - d_main
+        w = xy(sign * (width_m - wing_w) / 2, front + d_main + wing_d / 2)
+        mb.box(
+            [w[0], w[1], z0 + height * 0.4], [wing_w, wing_d, height * 0.8], yaw, Material.BUILDING
+        )
     if style == 0 and n_floors >= 2:  # balconies
         per_row = max(1, int(width_m // 4.5))
         for f in range(1, n_floors):
@@ -658,7 +665,7 @@ def building_mesh(
                 Material.GLASS,
             )
     for _ in range(int(rng.integers(0, 3))):  # roof boxes: stairwells, plant rooms
-        r = xy(rng.uniform(-0.3, 0.3) * width_m, rng.uniform(-0.2, 0.3) * depth_m)
+        r = xy(rng.uniform(-0.3, 0.3) * width_m, v_main + rng.uniform(-0.2, 0.2) * d_main)
         mb.box(
             [r[0], r[1], z0 + height + 1.2],
             [rng.uniform(2, 5), rng.uniform(2, 5), 2.4],
@@ -676,13 +683,17 @@ def _background(
     starts, ends, _ = roads.segments()
     seg_yaw = np.arctan2(ends[:, 1] - starts[:, 1], ends[:, 0] - starts[:, 0])
     mids = 0.5 * (starts + ends)
-    for _ in range(tries):
+    area_factor = (x1 - x0) * (y1 - y0) / 400.0**2  # 400 tries fill a 400 m x 400 m place
+    for _ in range(int(tries * max(1.0, area_factor))):
         centre = np.array([rng.uniform(x0 + 10, x1 - 10), rng.uniform(y0 + 10, y1 - 10)])
-        yaw = float(seg_yaw[np.argmin(np.linalg.norm(mids - centre, axis=1))])
+        nearest = int(np.argmin(np.linalg.norm(mids - centre, axis=1)))
+        yaw = float(seg_yaw[nearest])
         w, d = rng.uniform(10.0, 30.0), rng.uniform(10.0, 22.0)
         if occ.free(centre, w + 2, d + 2, yaw):
             occ.reserve(centre, w + 2, d + 2, yaw)
             normal = np.array([-np.sin(yaw), np.cos(yaw)])
+            if np.dot(mids[nearest] - centre, normal) < 0:  # the street facade faces the road
+                normal = -normal
             buildings.append(
                 building_mesh(
                     rng, centre, w, d, yaw, float(terrain.height(*centre)), style["floors"], normal

@@ -262,7 +262,7 @@ class Trainer:
         from tqdm import tqdm
 
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        if self.dist.is_main and not (self.run_dir / "config.yaml").exists():
+        if self.dist.is_main:  # the resolved config of this invocation (--resume may extend it)
             write_config(self.config, self.run_dir / "config.yaml")
         budget_s = None if max_minutes is None else max_minutes * 60.0
         start = time.monotonic()
@@ -283,7 +283,9 @@ class Trainer:
                 bar.set_postfix(loss=f"{terms['loss']:.4f}")
                 if self.state.global_step % self.cfg.checkpoint_every_steps == 0:
                     self.save_last()
-                if budget_s is not None and time.monotonic() - start > budget_s:
+                    self._write_logs()
+                over = budget_s is not None and time.monotonic() - start > budget_s
+                if distributed.any_rank(over, self.dist, self.device):  # ranks stop together
                     stop = True
                     break
             bar.close()
@@ -305,7 +307,9 @@ class Trainer:
             sums[key] = sums.get(key, 0.0) + value
         self.state.epoch_sums = sums
         row = {"step": self.state.global_step, "epoch": self.sampler.epoch + 1, **terms}
-        self.state.step_rows = [*(self.state.step_rows or []), row]
+        if self.state.step_rows is None:
+            self.state.step_rows = []
+        self.state.step_rows.append(row)
 
 
 def train(

@@ -1,0 +1,88 @@
+"""`helios train` end to end on a small hand-made benchmark dataset (real io, overlap, mining,
+evaluation), with a tiny registered model; CLI errors."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from _training_helpers import (
+    TinyPointNet,
+    one_thread,  # noqa: F401  (autouse fixture)
+)
+from helios_lpr.cli import app
+from helios_lpr.io import write_sequence
+from helios_lpr.model import registry
+from helios_lpr.training.checkpoint import load_model, read_checkpoint
+
+
+def write_place(split, place: str, sessions: int, sensors: tuple[str, ...], rng) -> None:
+    """Scans of a landmark world along x (5 m apart), in the sensor frame, 8192 points each."""
+    world = rng.uniform([-20, -30, 0], [80, 30, 10], (2000, 3))
+    for s in range(1, sessions + 1):
+        for sensor in sensors:
+            xs = np.arange(0.0, 60.0, 5.0) + 0.7 * s
+            scans, poses = [], []
+            for x in xs:
+                local = world - np.array([x, 0.0, 0.0])
+                near = local[np.linalg.norm(local[:, :2], axis=1) < 40.0]
+                if sensor == "Aeva":  # a narrow forward field of view
+                    near = near[near[:, 0] > np.abs(near[:, 1])]
+                pick = near[rng.integers(len(near), size=8192)]
+                scans.append(np.c_[pick / 100.0, np.full(8192, 0.5)].astype(np.float32))
+                pose = np.eye(4)
+                pose[0, 3] = x
+                poses.append(pose)
+            stamps = 1_700_000_000_000_000_000 + np.arange(len(xs), dtype=np.int64) * 10**9
+            write_sequence(split / f"{place}{s:02d}-{sensor}", stamps, scans,
+                           np.c_[xs, np.zeros_like(xs)], np.stack(poses))
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    rng = np.random.default_rng(0)
+    write_place(tmp_path / "data" / "train", "Lane", 2, ("Ouster", "Aeva"), rng)
+    write_place(tmp_path / "data" / "val", "Loop", 2, ("Ouster", "Aeva"), rng)
+    return tmp_path / "data"
+
+
+def test_train_caches_overlaps_and_tuples_trains_validates_and_resumes(dataset, tmp_path,
+                                                                          monkeypatch):
+    monkeypatch.setitem(registry.MODELS, "tiny-test", lambda **kw: TinyPointNet(**kw))
+    run = tmp_path / "run"
+    args = ["train", "--data", str(dataset), "--model", "tiny-test", "--epochs", "1",
+            "--out", str(run), "--no-progress", "--set", "train.batch_size=16",
+            "--set", "train.chunk_size=8", "--set", "overlap.workers=1"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    for split, name in [("train", "overlap_Lane.npz"), ("train", "tuples.npz"),
+                        ("val", "overlap_Loop.npz")]:
+        assert (dataset / split / name).is_file()
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert len(rows) == 1 and 0.0 <= float(rows[0]["val_ar1"]) <= 1.0
+    _, cfg, state = read_checkpoint(run / "last.safetensors")
+    assert cfg.model.name == "tiny-test" and state["data"] == str(dataset.resolve())
+    assert load_model(run / "best.safetensors").descriptor_dim == 8
+    # A second `train` into the same folder is refused; --resume extends the run.
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code != 0 and "--resume" in again.output
+    resumed = CliRunner().invoke(app, ["train", "--resume", str(run), "--epochs", "2",
+                                       "--no-progress"])
+    assert resumed.exit_code == 0, resumed.output
+    assert [r["epoch"] for r in csv.DictReader((run / "metrics.csv").open())] == ["1", "2"]
+
+
+def test_train_cli_errors_are_clear(tmp_path):
+    result = CliRunner().invoke(app, ["train", "--out", str(tmp_path / "r")])
+    assert result.exit_code != 0 and "--data" in result.output
+    result = CliRunner().invoke(app, ["train", "--data", str(tmp_path), "--out",
+                                      str(tmp_path / "r"), "--no-progress"])
+    assert result.exit_code != 0 and "no train/ split" in result.output
+    result = CliRunner().invoke(app, ["train", "--resume", str(tmp_path / "nothing")])
+    assert result.exit_code != 0 and "does not exist" in result.output
+    result = CliRunner().invoke(app, ["train", "--data", str(tmp_path), "--out", str(tmp_path),
+                                      "--set", "train.epochz=3"])
+    assert result.exit_code != 0 and "unknown key" in result.output
