@@ -46,25 +46,30 @@ def test_all_baselines_are_registered():
 def test_output_shape_and_finite(model):
     name, net = model
     net.train()
-    out = net(_scans(2, n_points=700))
+    out = net(_scans(2, n_points=400))
     assert out.shape == (2, net.descriptor_dim), name
     assert out.dtype == torch.float32 and torch.isfinite(out).all()
+
+
+def _backward(net, scans: list[torch.Tensor], weights: torch.Tensor) -> list[str]:
+    """One backward pass; names of the parameters without a non-zero gradient."""
+    net.zero_grad()
+    (net(scans) * weights).sum().backward()
+    return [n for n, p in net.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
 
 
 def test_every_parameter_gets_a_gradient(model):
     name, net = model
     torch.manual_seed(1)
     net.train()
-    scans = _scans(2, n_points=700, seed=1)
+    scans = _scans(2, n_points=400, seed=1)
     weights = torch.randn(2, net.descriptor_dim)
-    # One SGD step first: zero-initialised layers (PointNet's T-Net heads) block the gradient of the
-    # layers before them only at initialisation.
-    optimizer = torch.optim.SGD(net.parameters(), lr=1e-2)
-    for _ in range(2):
-        optimizer.zero_grad()
-        (net(scans) * weights).sum().backward()
-        optimizer.step()
-    missing = [n for n, p in net.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    missing = _backward(net, scans, weights)
+    if missing:
+        # Zero-initialised layers (PointNet's T-Net heads) block the gradient of the layers before
+        # them only at initialisation: after one SGD step every parameter must receive one.
+        torch.optim.SGD(net.parameters(), lr=1e-2).step()
+        missing = _backward(net, scans, weights)
     assert not missing, f"{name}: no gradient for {missing}"
     assert all(torch.isfinite(p.grad).all() for p in net.parameters())
 
@@ -74,7 +79,7 @@ def test_eval_descriptor_ignores_batch_mates_point_order_and_sizes(model):
     # shuffled: batch independence (eval mode), point-order invariance and mixed sizes in one go.
     name, net = model
     net.eval()
-    other, scan = _scans(1, n_points=500, seed=2)[0], _scans(1, n_points=900, seed=3)[0]
+    other, scan = _scans(1, n_points=300, seed=2)[0], _scans(1, n_points=500, seed=3)[0]
     perm = torch.randperm(len(scan), generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         together = net([other, scan])

@@ -24,6 +24,10 @@ def test_every_place_kind_has_city_contents(kind):
     assert len(world.buildings) >= 10 and len(world.trees) >= 10 and len(world.parking) >= 10
     heights = [b.vertices[:, 2].max() - b.vertices[:, 2].min() for b in world.buildings]
     assert np.ptp(heights) > 6.0  # varied heights
+    # nothing built on a carriageway: every building vertex is off the road (balconies may overhang
+    # the 3 m sidewalk)
+    vertices = np.concatenate([b.vertices for b in world.buildings + world.spare_buildings])
+    assert world.roads.clearance(vertices[:, :2]).min() > 2.5
     if kind == "bridge":
         assert Material.WATER in materials and any(e.bridge for e in world.roads.edges)
     # every node is reachable (routes can go anywhere)

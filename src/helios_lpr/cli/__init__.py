@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from helios_lpr.cli import (  # noqa: F401  (importing registers the commands)
+    ablate_cmd,
     config_cmd,
     demo_cmd,
     describe_cmd,

@@ -64,12 +64,23 @@ def cache_overlaps(split_root: str | Path, config: Any, progress: bool = True) -
     return paths
 
 
+def tuples_path(split_root: str | Path, mining: Any) -> Path:
+    """Cache file of the split's tuples for one mining kind (the kinds never share a file).
+
+    Overlap-based tuples keep the documented `tuples.npz`; distance-based ones go to
+    `tuples_distance.npz`, so an ablation that switches `mining.kind` cannot reuse the other's
+    cache.
+    """
+    root = Path(split_root)
+    return root / ("tuples.npz" if mining.kind == "overlap" else f"tuples_{mining.kind}.npz")
+
+
 def cache_tuples(split_root: str | Path, config: Any, progress: bool = True) -> Any:
-    """The split's PairIndex from `tuples.npz`, mined (and saved) first when missing."""
+    """The split's PairIndex from its `tuples_path`, mined (and saved) first when missing."""
     from helios_lpr.overlap.mining import PairIndex, mine_distance, mine_overlap
 
     root = Path(split_root)
-    path = root / "tuples.npz"
+    path = tuples_path(root, config.mining)
     if not path.exists():
         m = config.mining
         if m.kind == "overlap":

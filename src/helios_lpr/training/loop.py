@@ -325,7 +325,7 @@ def train(
     Under torchrun every rank calls this; rank 0 prepares the caches and writes the run folder.
     """
     from helios_lpr.model import build_model
-    from helios_lpr.training.dataset import ScanStore, cache_overlaps, cache_tuples
+    from helios_lpr.training.dataset import ScanStore, cache_overlaps, cache_tuples, tuples_path
     from helios_lpr.training.validation import SplitValidator
 
     root = Path(data_root)
@@ -346,7 +346,7 @@ def train(
     distributed.barrier()
     from helios_lpr.overlap.mining import PairIndex
 
-    pairs = PairIndex.load(train_root / "tuples.npz")
+    pairs = PairIndex.load(tuples_path(train_root, config.mining))
     scans = ScanStore(train_root, pairs.scan_paths, config.data.scale_m)
     validator = SplitValidator(val_root, config, device) if has_val and info.is_main else None
     torch.manual_seed(config.train.seed)  # weight initialisation
