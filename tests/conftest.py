@@ -1,4 +1,4 @@
-"""Shared fixtures. Real sample scans are read from ../shared/data/real (override: HELIOS_REAL_DATA)."""
+"""Shared fixtures. Real samples come from ../shared/data/real (or HELIOS_REAL_DATA)."""
 
 from __future__ import annotations
 

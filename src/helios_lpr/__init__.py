@@ -1,4 +1,4 @@
-"""helios-lpr: HeLiOS heterogeneous LiDAR place recognition (Jung et al., ICRA 2025) in pure PyTorch.
+"""helios-lpr: HeLiOS heterogeneous LiDAR place recognition (Jung et al., ICRA 2025), PyTorch.
 
 Nothing heavy is imported here; `describe` loads the model stack on first use.
 """

@@ -3,7 +3,7 @@
 Defaults run without a file. Lengths are in metres (``*_m``), angles in degrees (``*_deg``); the
 conversion to the benchmark's /100 units happens once, where a stage needs it.
 
-Each stage owns its section; add fields there, with units in the name and a short note for odd values.
+Each stage owns its section; add fields there, units in the name, a short note for odd values.
 """
 
 from __future__ import annotations
@@ -67,14 +67,23 @@ class MiningConfig(Section):
 
 class ModelConfig(Section):
     name: str = "helios-s"  # a build_model name: helios, helios-s, minkloc3dv2, pointnetvlad, ...
-    overrides: dict[str, Any] = Field(default_factory=dict)  # passed to build_model(name, **overrides)
+    overrides: dict[str, Any] = Field(
+        default_factory=dict
+    )  # passed to build_model(name, **overrides)
 
 
 class LossConfig(Section):
-    # helios: 0.8 TSAP + 0.1 GT(q,p,s) + 0.1 GT(q,s,n); tsap: TSAP only; tsap_all: TSAP on (p,n), (p,s)
+    # helios: 0.8 TSAP + 0.1 GT(q,p,s) + 0.1 GT(q,s,n); tsap: TSAP only;
+    # tsap_all: TSAP on (p,n), (p,s)
     # and (s,n); triplet_*: TSAP + fixed-margin triplets on (s,n), (p,s) or both (paper Table IV).
     kind: Literal[
-        "helios", "tsap", "tsap_all", "triplet_sn", "triplet_ps", "triplet_both", "lazy_quadruplet",
+        "helios",
+        "tsap",
+        "tsap_all",
+        "triplet_sn",
+        "triplet_ps",
+        "triplet_both",
+        "lazy_quadruplet",
         "batch_hard_triplet",
     ] = "helios"
     weights: Literal["code", "paper"] = "code"  # code: 0.8/0.1/0.1, paper: 1/0.1/0.1
@@ -101,14 +110,22 @@ class TrainConfig(Section):
     device: str = "auto"  # auto | cpu | cuda
     amp: bool = True  # bfloat16 autocast, GPU only
     augment: bool = True
-    block_scale: list[float] = Field(default_factory=lambda: [0.02, 0.1])  # block removal area fraction
-    checkpoint_every_steps: int = 50  # last.safetensors also mid-epoch, so --resume loses little work
-    max_minutes: float | None = None  # wall-clock budget; ends the epoch at the next step, then stops
+    block_scale: list[float] = Field(
+        default_factory=lambda: [0.02, 0.1]
+    )  # block removal area fraction
+    checkpoint_every_steps: int = (
+        50  # last.safetensors also mid-epoch, so --resume loses little work
+    )
+    max_minutes: float | None = (
+        None  # wall-clock budget; ends the epoch at the next step, then stops
+    )
 
     @model_validator(mode="after")
     def _positive(self) -> TrainConfig:
         if self.batch_size < 2 or self.chunk_size < 1 or self.epochs < 1:
-            raise ValueError("train.batch_size must be >= 2, train.chunk_size and train.epochs >= 1")
+            raise ValueError(
+                "train.batch_size must be >= 2, train.chunk_size and train.epochs >= 1"
+            )
         if self.checkpoint_every_steps < 1 or self.val_every < 1:
             raise ValueError("train.checkpoint_every_steps and train.val_every must be >= 1")
         return self
@@ -138,7 +155,7 @@ class HeliosConfig(Section):
 
 
 def _parse_value(text: str) -> Any:
-    """YAML scalar/list syntax for ``--set`` values: ``3``, ``1e-3``, ``true``, ``[40, 70]``, ``cpu``."""
+    """YAML syntax for ``--set`` values: ``3``, ``1e-3``, ``true``, ``[40, 70]``, ``cpu``."""
     return yaml.safe_load(text)
 
 
@@ -177,7 +194,9 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         except (OSError, yaml.YAMLError) as exc:
             raise ValueError(f"cannot read config {path}: {exc}") from exc
         if not isinstance(raw, dict):
-            raise ValueError(f"config {path}: top level must be a mapping, found {type(raw).__name__}")
+            raise ValueError(
+                f"config {path}: top level must be a mapping, found {type(raw).__name__}"
+            )
         config = HeliosConfig.model_validate(raw)
     return apply_overrides(config, overrides or [])
 

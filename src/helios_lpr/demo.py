@@ -1,4 +1,4 @@
-"""`helios demo`: the whole pipeline on the embedded simulated default, stage by stage, with caching.
+"""`helios demo`: the whole pipeline on the embedded simulated default, cached per stage.
 
 1. simulate the preset's dataset (train / val / test splits, four sensors, several sessions);
 2. overlap matrices (Eq. 3) of every place and the training tuples;
@@ -7,7 +7,8 @@
 5. evaluate under the HeLiPR protocol (Table I layout) and measure runtime;
 6. write the HTML report; check sim-to-real on the real Avia/Aeva sample pairs when present.
 
-Every stage writes its output into the run folder and is skipped when that output exists, so a second
+Every stage writes its output into the run folder and is skipped when that output exists, so a
+second
 run reuses the simulated data, overlaps and trained models.
 """
 
@@ -58,10 +59,24 @@ class DemoPreset:
 
 
 DEMO_PRESETS: dict[str, DemoPreset] = {
-    "tiny": DemoPreset("tiny", epochs=1, minutes_per_method=0.5, batch_size=16, chunk_size=16,
-                       milestones=(100,), runtime_scans=3),
-    "demo": DemoPreset("demo", epochs=12, minutes_per_method=2.5, batch_size=64, chunk_size=32,
-                       milestones=(8,), runtime_scans=10),
+    "tiny": DemoPreset(
+        "tiny",
+        epochs=1,
+        minutes_per_method=0.5,
+        batch_size=16,
+        chunk_size=16,
+        milestones=(100,),
+        runtime_scans=3,
+    ),
+    "demo": DemoPreset(
+        "demo",
+        epochs=12,
+        minutes_per_method=2.5,
+        batch_size=64,
+        chunk_size=32,
+        milestones=(8,),
+        runtime_scans=10,
+    ),
 }
 
 
@@ -82,7 +97,9 @@ def get_preset(name: str) -> DemoPreset:
     try:
         return DEMO_PRESETS[name]
     except KeyError:
-        raise ValueError(f"unknown demo preset {name!r}; known: {', '.join(DEMO_PRESETS)}") from None
+        raise ValueError(
+            f"unknown demo preset {name!r}; known: {', '.join(DEMO_PRESETS)}"
+        ) from None
 
 
 def training_config(preset: DemoPreset, method: str, seed: int = 0) -> HeliosConfig:
@@ -107,7 +124,7 @@ def training_config(preset: DemoPreset, method: str, seed: int = 0) -> HeliosCon
 
 
 def ensure_dataset(data_dir: Path, preset: DemoPreset, seed: int, progress: bool) -> Path:
-    """Simulate the dataset unless ``data_dir/dataset.json`` already describes the same preset+seed."""
+    """Simulate the dataset unless ``data_dir/dataset.json`` holds the same preset+seed."""
     from helios_lpr.simulation import simulate
 
     manifest = data_dir / "dataset.json"
@@ -119,8 +136,13 @@ def ensure_dataset(data_dir: Path, preset: DemoPreset, seed: int, progress: bool
             f"{data_dir} holds preset {meta.get('preset')!r} seed {meta.get('seed')!r}, not "
             f"{preset.sim_preset!r} seed {seed}: choose another --out or delete it"
         )
-    return simulate(preset.sim_preset, data_dir, seed=seed, progress=progress,
-                    workers=min(2, os.cpu_count() or 1))
+    return simulate(
+        preset.sim_preset,
+        data_dir,
+        seed=seed,
+        progress=progress,
+        workers=min(2, os.cpu_count() or 1),
+    )
 
 
 def ensure_overlaps_and_tuples(data_dir: Path, progress: bool) -> None:
@@ -135,14 +157,20 @@ def ensure_overlaps_and_tuples(data_dir: Path, progress: bool) -> None:
 
 
 def ensure_trained(data_dir: Path, run_dir: Path, config: HeliosConfig, progress: bool) -> Path:
-    """Train one method (resuming an interrupted run); returns the checkpoint used for evaluation."""
+    """Train one method (resuming an interrupted run); returns the checkpoint to evaluate."""
     from helios_lpr.training.loop import train
 
     done = run_dir / "done.json"
     if not done.exists():
         resume = (run_dir / "last.safetensors").exists()
-        rows = train(config, data_dir, run_dir, resume=resume, progress=progress,
-                     validate=(data_dir / "val").is_dir())
+        rows = train(
+            config,
+            data_dir,
+            run_dir,
+            resume=resume,
+            progress=progress,
+            validate=(data_dir / "val").is_dir(),
+        )
         done.write_text(json.dumps({"epochs": len(rows)}, indent=1))
     best = run_dir / "best.safetensors"
     return best if best.exists() else run_dir / "last.safetensors"
@@ -164,8 +192,9 @@ def test_location(data_dir: Path):
     return out
 
 
-def describe_and_evaluate(method: str, describer, retriever, data_dir: Path, cache: Path,
-                          progress: bool) -> Any:
+def describe_and_evaluate(
+    method: str, describer, retriever, data_dir: Path, cache: Path, progress: bool
+) -> Any:
     """Descriptors of the test place(s) (cached as .npz) and their evaluation."""
     from helios_lpr.evaluation import evaluate
     from helios_lpr.evaluation.descriptors import (
@@ -190,7 +219,7 @@ def describe_and_evaluate(method: str, describer, retriever, data_dir: Path, cac
 
 
 def runtime_of(describer, retriever, data_dir: Path, n_scans: int) -> Any:
-    """Table V split for one method: inference on raw test scans + retrieval against its database."""
+    """Table V split for one method: inference on raw test scans + retrieval against ~1.6k."""
     from helios_lpr.evaluation.runtime import runtime_report
     from helios_lpr.io import load_scan
 
@@ -199,15 +228,23 @@ def runtime_of(describer, retriever, data_dir: Path, n_scans: int) -> Any:
     step = max(1, len(paths) // max(1, n_scans))
     scans = [load_scan(p, "benchmark") for p in paths[::step][:n_scans]]
     db = describer(scans)
-    return runtime_report(np.repeat(db, max(1, 1600 // len(db) + 1), axis=0)[:1600], db,
-                          describe=describer, scans=scans, retriever=retriever)
+    return runtime_report(
+        np.repeat(db, max(1, 1600 // len(db) + 1), axis=0)[:1600],
+        db,
+        describe=describer,
+        scans=scans,
+        retriever=retriever,
+    )
 
 
 def real_data_dir() -> Path | None:
     """``HELIOS_REAL_DATA`` or ``../shared/data/real`` next to the working directory, if present."""
     env = os.environ.get("HELIOS_REAL_DATA")
     candidates = [Path(env)] if env else []
-    candidates += [Path.cwd().parent / "shared" / "data" / "real", Path.cwd() / "shared" / "data" / "real"]
+    candidates += [
+        Path.cwd().parent / "shared" / "data" / "real",
+        Path.cwd() / "shared" / "data" / "real",
+    ]
     for path in candidates:
         if (path / "helipr_avia").is_dir() and (path / "helipr_aeva").is_dir():
             return path
@@ -215,7 +252,7 @@ def real_data_dir() -> Path | None:
 
 
 def sim_to_real(model, real_dir: Path) -> dict[str, Any]:
-    """Does each real Avia scan's nearest Aeva descriptor belong to the scan taken at the same moment?"""
+    """Is each real Avia scan's nearest Aeva descriptor the one taken at the same moment?"""
     from helios_lpr import describe
     from helios_lpr.io import load_scan
 
@@ -266,8 +303,9 @@ def run_demo(
     methods = list(methods) if methods else [*LEARNED_DEFAULT, *HANDCRAFTED_DEFAULT]
     unknown = [m for m in methods if m not in METHODS and m not in list_models()]
     if unknown:
-        raise ValueError(f"unknown method(s) {unknown}; models: {list_models()}, "
-                         f"handcrafted: {sorted(METHODS)}")
+        raise ValueError(
+            f"unknown method(s) {unknown}; models: {list_models()}, handcrafted: {sorted(METHODS)}"
+        )
     learned = [m for m in methods if m not in METHODS]
     timings: dict[str, float] = {}
 
@@ -288,8 +326,9 @@ def run_demo(
     for method in learned:
         run_dir = out / "runs" / method
         config = training_config(spec, method, seed)
-        ckpt = stage(f"train {method}",
-                     lambda c=config, r=run_dir: ensure_trained(data_dir, r, c, progress))
+        ckpt = stage(
+            f"train {method}", lambda c=config, r=run_dir: ensure_trained(data_dir, r, c, progress)
+        )
         models[method] = load_model(ckpt)
         describers[method] = (model_describer(models[method]), None)
     if "helios-s" in learned:
@@ -299,16 +338,22 @@ def run_demo(
         describers[UNTRAINED_REFERENCE] = (model_describer(build_model("helios-s")), None)
     for method in methods:
         if method in METHODS:
-            describers[method] = (handcrafted_describer(METHODS[method]),
-                                  method_retriever(METHODS[method]))
+            describers[method] = (
+                handcrafted_describer(METHODS[method]),
+                method_retriever(METHODS[method]),
+            )
 
     results: dict[str, Any] = {}
     runtime: dict[str, Any] = {}
     for name, (describer, retriever) in describers.items():
         cache = out / "descriptors" / name.replace(" ", "_").replace("(", "").replace(")", "")
         cache.mkdir(parents=True, exist_ok=True)
-        results[name] = stage(f"evaluate {name}", lambda d=describer, r=retriever, c=cache, n=name:
-                              describe_and_evaluate(n, d, r, data_dir, c, progress))
+        results[name] = stage(
+            f"evaluate {name}",
+            lambda d=describer, r=retriever, c=cache, n=name: describe_and_evaluate(
+                n, d, r, data_dir, c, progress
+            ),
+        )
         runtime[name] = runtime_of(describer, retriever, data_dir, spec.runtime_scans)
 
     real = real_data_dir()
@@ -316,12 +361,27 @@ def run_demo(
     if real is not None and "helios-s" in models:
         check = stage("sim-to-real check", lambda: sim_to_real(models["helios-s"], real))
     locations = [loc for loc, _ in test_location(data_dir)]
-    extra = {"preset": preset, "seed": seed, "methods": methods, "timings_s": timings,
-             "budget": {"epochs": spec.epochs, "minutes_per_method": spec.minutes_per_method,
-                        "batch_size": spec.batch_size}}
+    extra = {
+        "preset": preset,
+        "seed": seed,
+        "methods": methods,
+        "timings_s": timings,
+        "budget": {
+            "epochs": spec.epochs,
+            "minutes_per_method": spec.minutes_per_method,
+            "batch_size": spec.batch_size,
+        },
+    }
     if check is not None:
-        extra["sim_to_real"] = {k: check[k] for k in ("pairs", "nearest_aeva", "correct", "n",
-                                                      "accuracy", "chance")}
-    files = write_report(results, out / "report", location=locations, extra=extra, runtime=runtime,
-                         title=f"helios demo ({preset})")
+        extra["sim_to_real"] = {
+            k: check[k] for k in ("pairs", "nearest_aeva", "correct", "n", "accuracy", "chance")
+        }
+    files = write_report(
+        results,
+        out / "report",
+        location=locations,
+        extra=extra,
+        runtime=runtime,
+        title=f"helios demo ({preset})",
+    )
     return DemoResult(out, table_markdown(results), files["html"], results, timings, check)

@@ -1,6 +1,6 @@
 """The data contract passed between stages (numpy only, no I/O).
 
-Naming of benchmark folders: ``<Place><NN>-<Sensor>``, e.g. ``Town01-Ouster``; the place is letters only.
+Naming of benchmark folders: ``<Place><NN>-<Sensor>``, e.g. ``Town01-Ouster``; place = letters.
 Global index of a location: folders sorted by name, then trajectory.csv rows (PROTOCOL.md 1.4).
 """
 
@@ -74,7 +74,9 @@ class Location:
 
     place: str
     sequences: list[Sequence]
-    offsets: np.ndarray = field(init=False)  # (S + 1,) int64: global rows of sequence s = offsets[s]:offsets[s+1]
+    offsets: np.ndarray = field(
+        init=False
+    )  # (S + 1,) int64: global rows of sequence s = offsets[s]:offsets[s+1]
 
     def __post_init__(self) -> None:
         counts = [len(s) for s in self.sequences]

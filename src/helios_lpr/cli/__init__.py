@@ -1,4 +1,4 @@
-"""`helios` command line. Each command lives in its own module; heavy imports stay inside commands."""
+"""`helios` command line. One module per command; heavy imports stay inside commands."""
 
 from __future__ import annotations
 

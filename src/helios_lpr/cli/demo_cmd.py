@@ -11,11 +11,15 @@ from helios_lpr.cli.app import app, fail
 
 @app.command("demo")
 def demo_cmd(
-    preset: str = typer.Option("demo", "--preset", help="tiny (about a minute) or demo (< 15 min on 2 CPU cores)."),
+    preset: str = typer.Option(
+        "demo", "--preset", help="tiny (about a minute) or demo (< 15 min on 2 CPU cores)."
+    ),
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Run folder (stages cached inside)."),
     methods: str = typer.Option(
-        "", "--methods",
-        help="Comma-separated methods (default: helios-s,minkloc3dv2,pointnetvlad,solid,scancontext).",
+        "",
+        "--methods",
+        help="Comma-separated methods "
+        "(default: helios-s,minkloc3dv2,pointnetvlad,solid,scancontext).",
     ),
     seed: int = typer.Option(0, "--seed", help="Simulation and training seed."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
@@ -34,15 +38,18 @@ def demo_cmd(
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     chosen = [m.strip() for m in methods.split(",") if m.strip()] or None
     try:
-        result = run_demo(out, preset=preset, methods=chosen, seed=seed, progress=not quiet,
-                          say=typer.echo)
+        result = run_demo(
+            out, preset=preset, methods=chosen, seed=seed, progress=not quiet, say=typer.echo
+        )
     except ValueError as exc:
         fail(str(exc))
     typer.echo("")
     typer.echo(result.table_markdown)
     if result.sim_to_real is not None:
         s = result.sim_to_real
-        typer.echo(f"sim-to-real: {s['correct']}/{s['n']} real Avia scans retrieve their Aeva partner "
-                   f"(chance {s['chance']:.2f})")
+        typer.echo(
+            f"sim-to-real: {s['correct']}/{s['n']} real Avia scans retrieve their Aeva partner "
+            f"(chance {s['chance']:.2f})"
+        )
     total = sum(result.timings_s.values())
     typer.echo(f"total {total / 60:.1f} min; report: {result.report_html}")
