@@ -51,8 +51,8 @@ def test_variants_change_what_their_table_ablates():
     budget = Budget(model="helios")
     losses = {variant_config(v, budget).loss.kind for v in TABLES["loss"].values()}
     assert losses == {"tsap", "tsap_all", "triplet_sn", "triplet_ps", "triplet_both", "helios"}
-    modes = [variant_config(v, budget).model.overrides["attention"]
-             for v in TABLES["attention"].values()]  # fmt: skip
+    modes = [build_model("helios", **dict(variant_config(v, budget).model.overrides))
+             .backbone.attention_mode for v in TABLES["attention"].values()]  # fmt: skip
     assert modes == ["none", "full-radius", "local", "local+expansion"]
     dims = []
     for v in TABLES["dims"].values():
@@ -61,13 +61,15 @@ def test_variants_change_what_their_table_ablates():
     assert dims == [8 * 32, 16 * 32, 32 * 64, 32 * 64 + 256, 64 * 128, 64 * 128 + 256]
     kinds = [variant_config(v, budget).mining.kind for v in TABLES["mining"].values()]
     assert kinds == ["distance", "overlap"]
-    # every table's last row is the full model: HeLiOS defaults, guided triplet, overlap mining
-    defaults = {"attention": "local+expansion", "num_clusters": 64, "cluster_dim": 128,
-                "token_dim": 256}
-    for t in TABLES.values():
-        config = variant_config(list(t.values())[-1], budget)
-        assert config.loss.kind == "helios" and config.mining.kind == "overlap"
-        assert config.model.overrides.items() <= defaults.items()
+    # every table's last row is the full model (guided triplet, overlap mining), one config
+    full = {dump_config(variant_config(list(TABLES[t].values())[-1], budget))
+            for t in ("loss", "attention", "mining")}  # fmt: skip
+    assert len(full) == 1
+    helios_s = Budget(model="helios-s")
+    last_dims = variant_config(TABLES["dims"]["(64, 128, 256) (full)"], helios_s).model
+    assert build_model(last_dims.name, **dict(last_dims.overrides)).descriptor_dim == 8448
+    config = variant_config(TABLES["loss"]["TSAP + guided triplet (full)"], budget)
+    assert config.loss.kind == "helios" and config.mining.kind == "overlap"
 
 
 def test_budget_without_minutes_trains_by_epochs_only():
@@ -100,7 +102,8 @@ def test_cells_are_none_without_evaluated_pairs():
 def test_markdown_has_paper_layout_and_numbers():
     cells = {"Aeva": (0.5, 0.75), "Ouster": (0.25, 1.0)}
     results = {"TSAP only": VariantResult("TSAP only", cells)}
-    md = table_markdown("loss", results)
+    md = table_markdown("loss", results, budget=Budget(model="helios-s", epochs=2, minutes=0.5))
+    assert "base model helios-s, 2 epoch(s), at most 0.5 min" in md
     header = next(line for line in md.splitlines() if line.startswith("| Variant"))
     assert [c.strip() for c in header.strip("|").split("|")] == [
         "Variant", "Aeva DB ours", "Aeva DB paper", "Ouster DB ours", "Ouster DB paper"]
@@ -141,6 +144,25 @@ def test_finished_variant_is_read_back_not_retrained(tmp_path):
     # the dataset does not exist: any attempt to train would raise
     got = run_variant(variant, budget, tmp_path / "missing", folder, False, progress=False)
     assert got == cached
+
+
+def test_identical_config_of_another_table_is_shared_not_retrained(tmp_path):
+    budget = Budget(epochs=1)
+    loss_full = TABLES["loss"]["TSAP + guided triplet (full)"]
+    first = tmp_path / "loss" / "full"
+    first.mkdir(parents=True)
+    (first / "config.yaml").write_text(dump_config(variant_config(loss_full, budget)))
+    cells = {"Aeva": (0.3, 0.4), "Ouster": (0.5, 0.6)}
+    (first / "result.json").write_text(json.dumps(VariantResult(loss_full.name, cells).to_json()))
+    attention_full = TABLES["attention"]["S.T. w/ r_w expanding (full)"]
+    got = run_variant(attention_full, budget, tmp_path / "missing", tmp_path / "attention" / "full",
+                      False, progress=False, share_root=tmp_path)
+    assert got.name == attention_full.name and got.cells == cells
+    assert (tmp_path / "attention" / "full" / "result.json").is_file()
+    # a different config (TSAP only) finds no twin and would train: the missing dataset raises
+    with pytest.raises(ValueError):
+        run_variant(TABLES["loss"]["TSAP only"], budget, tmp_path / "missing",
+                    tmp_path / "loss" / "tsap", False, progress=False, share_root=tmp_path)
 
 
 def test_changed_budget_refuses_the_old_folder(tmp_path):

@@ -45,6 +45,10 @@ def _paper(aeva: Cell, ouster: Cell) -> dict[str, Cell]:
 
 
 FULL_MODEL = _paper((0.784, 0.890), (0.809, 0.910))  # HeLiOS, every ablation's last row
+# The full model is the base config itself (guided triplet, local + expansion, (64, 128, 256),
+# overlap mining): no overrides, so its rows of the loss, attention and mining tables resolve to one
+# config and share one run.
+FULL = ()
 
 
 def _dims(m: int, l: int, e: int) -> tuple[str, ...]:
@@ -64,7 +68,7 @@ LOSS_VARIANTS: dict[str, Variant] = {v.name: v for v in (
             _paper((0.778, 0.887), (0.795, 0.905))),
     Variant("TSAP + triplet both", ("loss.kind=triplet_both",),
             _paper((0.778, 0.885), (0.800, 0.903))),
-    Variant("TSAP + guided triplet (full)", ("loss.kind=helios",), FULL_MODEL),
+    Variant("TSAP + guided triplet (full)", FULL, FULL_MODEL),
 )}
 
 # Table IV: the window attention of the backbone (model/backbone.py ATTENTION_MODES).
@@ -75,8 +79,7 @@ ATTENTION_VARIANTS: dict[str, Variant] = {v.name: v for v in (
             _paper((0.778, 0.888), (0.795, 0.901))),
     Variant("S.T. w/ r_w (local)", ("model.overrides.attention=local",),
             _paper((0.778, 0.891), (0.801, 0.906))),
-    Variant("S.T. w/ r_w expanding (full)", ("model.overrides.attention=local+expansion",),
-            FULL_MODEL),
+    Variant("S.T. w/ r_w expanding (full)", FULL, FULL_MODEL),
 )}
 
 # Table V: descriptor dimensions (m, l, e) -> m x l + e, with the paper's RTX 3090 runtimes (ms).
@@ -91,6 +94,7 @@ DIMS_VARIANTS: dict[str, Variant] = {v.name: v for v in (
             _paper((0.772, 0.886), (0.792, 0.901)), (26.5, 5.5)),
     Variant("(64, 128, 0)", _dims(64, 128, 0),
             _paper((0.778, 0.886), (0.796, 0.902)), (26.5, 19.6)),
+    # explicit, so that the row stays (64, 128, 256) on a helios-s base too
     Variant("(64, 128, 256) (full)", _dims(64, 128, 256), FULL_MODEL, (26.5, 19.8)),
 )}
 
@@ -98,7 +102,7 @@ DIMS_VARIANTS: dict[str, Variant] = {v.name: v for v in (
 # per mining kind (training/dataset.tuples_path).
 MINING_VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("distance-based mining", ("mining.kind=distance",)),
-    Variant("overlap-based mining (full)", ("mining.kind=overlap",), FULL_MODEL),
+    Variant("overlap-based mining (full)", FULL, FULL_MODEL),
 )}
 
 TABLES: dict[str, dict[str, Variant]] = {
@@ -198,15 +202,21 @@ def _fmt(cell: Cell | None) -> str:
 
 
 def table_markdown(table: str, results: Mapping[str, VariantResult],
-                   variants: Mapping[str, Variant] | None = None) -> str:
+                   variants: Mapping[str, Variant] | None = None,
+                   budget: Budget | None = None) -> str:
     """The paper's layout: rows = variants, columns Aeva DB | Ouster DB (ours, paper)."""
     variants = variants if variants is not None else get_table(table)
+    note = "AR@1 / AR@5, mean of Narrow and Wide over the test places."
+    if budget is not None:
+        minutes = "" if budget.minutes is None else f", at most {budget.minutes:g} min"
+        note += (f" Ours: base model {budget.model}, {budget.epochs} epoch(s){minutes}, batch "
+                 f"{budget.batch_size}, seed {budget.seed}; the paper's: HeLiOS, 80 epochs, "
+                 "HeLiPR.")
     runtime = table == "dims"
     header = ["Variant", "Aeva DB ours", "Aeva DB paper", "Ouster DB ours", "Ouster DB paper"]
     if runtime:
         header += ["dim", "ours ms (infer + retrieve)", "paper ms (RTX 3090)"]
-    lines = [f"### {TITLES.get(table, table)}", "",
-             "AR@1 / AR@5, mean of Narrow and Wide over the test places.", "",
+    lines = [f"### {TITLES.get(table, table)}", "", note, "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, variant in variants.items():
         res = results.get(name)
@@ -255,9 +265,24 @@ def _slug(name: str) -> str:
     return "_".join(part for part in keep.split("_") if part)
 
 
+def _finished_twin(out_root: Path, config_text: str, with_runtime: bool) -> Path | None:
+    """A finished variant folder under ``out_root`` (any table) that ran exactly this config."""
+    for config_path in sorted(out_root.glob("*/*/config.yaml")):
+        done = config_path.parent / "result.json"
+        if done.exists() and config_path.read_text() == config_text:
+            if not with_runtime or json.loads(done.read_text()).get("runtime") is not None:
+                return done
+    return None
+
+
 def run_variant(variant: Variant, budget: Budget, data_dir: Path, out_dir: Path,
-                with_runtime: bool, progress: bool) -> VariantResult:
-    """Train, describe, evaluate one variant, or read its finished result (same config only)."""
+                with_runtime: bool, progress: bool,
+                share_root: Path | None = None) -> VariantResult:
+    """Train, describe, evaluate one variant, or read its finished result (same config only).
+
+    share_root: reuse the result of a finished folder ``share_root/<table>/<variant>`` with the
+    identical config (the full model appears in every table), renamed to this variant.
+    """
     import time
 
     from helios_lpr.demo import describe_and_evaluate, ensure_trained, runtime_of
@@ -274,6 +299,13 @@ def run_variant(variant: Variant, budget: Budget, data_dir: Path, out_dir: Path,
     config_path.write_text(text)
     if done.exists():
         return VariantResult.from_json(json.loads(done.read_text()))
+    twin = _finished_twin(share_root, text, with_runtime) if share_root is not None else None
+    if twin is not None:
+        shared = VariantResult.from_json(json.loads(twin.read_text()))
+        shared = dataclasses.replace(shared, name=variant.name,
+                                     extra={**shared.extra, "shared_with": str(twin.parent)})
+        done.write_text(json.dumps(shared.to_json(), indent=1))
+        return shared
     start = time.perf_counter()
     ckpt = ensure_trained(data_dir, out_dir / "run", config, progress)
     train_s = time.perf_counter() - start
@@ -332,10 +364,13 @@ def run_ablation(table: str, data_dir: str | Path, out_dir: str | Path, budget: 
         folder = out / table / _slug(name)
         state = "cached" if (folder / "result.json").exists() else "run"
         say(f"[{table} {i}/{len(chosen)}] {name} ({state})")
-        results[name] = run_variant(variant, budget, data, folder, table == "dims", progress)
+        results[name] = run_variant(variant, budget, data, folder, table == "dims", progress,
+                                    share_root=out)
+        shared = results[name].extra.get("shared_with")
         say(f"    Aeva DB {_fmt(results[name].cells.get('Aeva'))}, "
-            f"Ouster DB {_fmt(results[name].cells.get('Ouster'))}")
-    markdown = table_markdown(table, results, chosen)
+            f"Ouster DB {_fmt(results[name].cells.get('Ouster'))}"
+            + (f" (same config as {shared}: reused)" if shared else ""))
+    markdown = table_markdown(table, results, chosen, budget)
     out.mkdir(parents=True, exist_ok=True)
     md_path, json_path = out / f"{table}.md", out / f"{table}.json"
     md_path.write_text(markdown)

@@ -39,7 +39,7 @@ METHOD_LOSS: dict[str, str] = {
     "helios-s": "helios",
     "minkloc3dv2": "tsap",
     "pointnetvlad": "lazy_quadruplet",
-    "logg3d": "batch_hard_triplet",
+    "logg3d": "lazy_quadruplet",
     "casspr": "batch_hard_triplet",
     "crossloc3d": "batch_hard_triplet",
 }

@@ -22,12 +22,15 @@ def ablate_cmd(
     seed: int = typer.Option(0, "--seed", help="Training seed, the same for every variant."),
     model: str = typer.Option("helios", "--model", help="Base model (helios or helios-s)."),
     batch_size: int = typer.Option(64, "--batch-size", min=2, help="Training batch size."),
-    variants: str = typer.Option("", "--variants", help="Comma-separated subset of variant names."),
+    variants: str = typer.Option("", "--variants",
+                                 help="Comma-separated subset of variants (names or slugs)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
 ) -> None:
     """Train, evaluate and tabulate every variant of one ablation table with the same budget.
 
-    Each variant writes OUT/<table>/<variant>/result.json; a rerun skips finished variants.
+    Each variant writes OUT/<table>/<variant>/result.json; a rerun skips finished variants, and
+    a variant whose config another table already ran in OUT (the full model) reuses that run.
+    --variants takes names or their slugs (e.g. tsap_only, 8_32_0).
     The table is AR@1 / AR@5 per database sensor (Aeva | Ouster), the mean of Narrow and Wide
     over the test places, with the paper's numbers alongside.
 
