@@ -1,4 +1,4 @@
-"""The demo's pieces: budgets resolve to valid configs, the sim-to-real check, the whole path (slow)."""
+"""The demo: budgets resolve to valid configs, the sim-to-real check, the whole path (slow)."""
 
 from __future__ import annotations
 
