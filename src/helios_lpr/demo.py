@@ -71,7 +71,7 @@ DEMO_PRESETS: dict[str, DemoPreset] = {
     "demo": DemoPreset(
         "demo",
         epochs=12,
-        minutes_per_method=2.5,
+        minutes_per_method=2.0,
         batch_size=64,
         chunk_size=32,
         milestones=(8,),
