@@ -14,6 +14,7 @@ run reuses the simulated data, overlaps and trained models.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -176,8 +177,13 @@ def ensure_trained(data_dir: Path, run_dir: Path, config: HeliosConfig, progress
     return best if best.exists() else run_dir / "last.safetensors"
 
 
-def test_location(data_dir: Path):
-    """The test split's (single) place with its overlap matrix."""
+@functools.lru_cache(maxsize=4)
+def test_location(data_dir: Path) -> tuple[tuple[Any, Any], ...]:
+    """(location, overlap matrix) of every place of the test split, read once per data folder.
+
+    Every method's evaluation and runtime measurement needs them; caching keeps the overlap files
+    from being re-read for each one.
+    """
     from helios_lpr.io import list_places, load_location
     from helios_lpr.overlap import load_overlap
 
@@ -189,7 +195,7 @@ def test_location(data_dir: Path):
     for place in places:
         location = load_location(root, place)
         out.append((location, load_overlap(root / f"overlap_{place}.npz", location)))
-    return out
+    return tuple(out)
 
 
 def describe_and_evaluate(
