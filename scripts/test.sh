@@ -4,7 +4,7 @@
 set -euo pipefail
 . "$(dirname "${BASH_SOURCE[0]}")/setup-env.sh"
 cd "$ROOT"
-ruff check src tests benchmarks
+ruff check src tests benchmarks scripts
 set +e
 python -m pytest "$@"
 rc=$?

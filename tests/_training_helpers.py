@@ -170,3 +170,28 @@ def ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
             json.dump({"losses": losses, "weights": weights}, handle)
     finally:
         dist.destroy_process_group()
+
+
+def write_place(split, place: str, sessions: int, sensors: tuple[str, ...], rng) -> None:
+    """Benchmark folders `split/<place><NN>-<sensor>`: scans of a landmark world along x (5 m
+    apart), in the sensor frame, 8192 points each."""
+    from helios_lpr.io import write_sequence
+
+    world = rng.uniform([-20, -30, 0], [80, 30, 10], (2000, 3))
+    for s in range(1, sessions + 1):
+        for sensor in sensors:
+            xs = np.arange(0.0, 60.0, 5.0) + 0.7 * s
+            scans, poses = [], []
+            for x in xs:
+                local = world - np.array([x, 0.0, 0.0])
+                near = local[np.linalg.norm(local[:, :2], axis=1) < 40.0]
+                if sensor == "Aeva":  # a narrow forward field of view
+                    near = near[near[:, 0] > np.abs(near[:, 1])]
+                pick = near[rng.integers(len(near), size=8192)]
+                scans.append(np.c_[pick / 100.0, np.full(8192, 0.5)].astype(np.float32))
+                pose = np.eye(4)
+                pose[0, 3] = x
+                poses.append(pose)
+            stamps = 1_700_000_000_000_000_000 + np.arange(len(xs), dtype=np.int64) * 10**9
+            write_sequence(split / f"{place}{s:02d}-{sensor}", stamps, scans,
+                           np.c_[xs, np.zeros_like(xs)], np.stack(poses))

@@ -7,6 +7,7 @@ import pytest
 from helios_lpr.demo import (
     DEMO_PRESETS,
     METHOD_LOSS,
+    ensure_trained,
     get_preset,
     run_demo,
     sim_to_real,
@@ -31,6 +32,18 @@ def test_unknown_preset_and_method_fail_clearly():
         get_preset("huge")
     with pytest.raises(ValueError, match="no default loss"):
         training_config(get_preset("tiny"), "nonexistent")
+
+
+def test_a_run_folder_trained_with_another_budget_is_refused_not_reused(tmp_path):
+    from helios_lpr.config import write_config
+
+    run = tmp_path / "run"
+    run.mkdir()
+    write_config(training_config(get_preset("demo"), "helios-s"), run / "config.yaml")
+    (run / "done.json").write_text("{}")
+    with pytest.raises(ValueError, match="another config"):
+        ensure_trained(tmp_path / "data", run, training_config(get_preset("tiny"), "helios-s"),
+                       progress=False)
 
 
 def test_sim_to_real_pairs_real_avia_with_aeva(real_file):

@@ -60,6 +60,20 @@ def test_table_markdown_has_the_table_one_layout(results):
     assert f"{cell[0]:.3f}".removeprefix("0") + "/" + f"{cell[4]:.3f}".removeprefix("0") in lines[2]
 
 
+def png_bytes() -> bytes:
+    import io
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(2, 2))
+    FigureCanvasAgg(fig)
+    fig.subplots().plot([0, 1], [1, 0])
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
 def test_write_report_multi_method(results, tmp_path):
     methods, locs = results
     runtime = {
@@ -75,7 +89,10 @@ def test_write_report_multi_method(results, tmp_path):
     for r in town.values():  # one place keeps the plots small
         r.tables = {"Town": r.tables["Town"]}
         r.cells = {"Town": r.cells["Town"]}
-    files = write_report(town, tmp_path, location=locs, extra={"seed": 0}, runtime=runtime)
+    figure = tmp_path / "curves_src.png"
+    figure.write_bytes(png_bytes())
+    files = write_report(town, tmp_path / "report", location=locs, extra={"seed": 0},
+                         runtime=runtime, figures={"Training curves: good": figure})
     metrics = json.loads(files["metrics"].read_text())
     assert set(metrics["methods"]) == {"good", "poor"}
     good = metrics["methods"]["good"]
@@ -89,7 +106,10 @@ def test_write_report_multi_method(results, tmp_path):
         assert files[key].stat().st_size > 1000
         assert files[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     page = files["html"].read_text()
-    assert page.count("data:image/png;base64,") == 4  # recall, PR and two maps, all embedded
+    # recall, PR, two maps and the extra figure, all embedded
+    assert page.count("data:image/png;base64,") == 5 and "Training curves: good" in page
+    with pytest.raises(ValueError, match="missing.png"):
+        write_report(town, tmp_path / "r2", figures={"x": tmp_path / "missing.png"})
     assert "Runtime per scan" in page and "12.4" in page
     assert files["table"].read_text() == table_markdown(town)
 

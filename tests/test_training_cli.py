@@ -12,33 +12,11 @@ from typer.testing import CliRunner
 from _training_helpers import (
     TinyPointNet,
     one_thread,  # noqa: F401  (autouse fixture)
+    write_place,
 )
 from helios_lpr.cli import app
-from helios_lpr.io import write_sequence
 from helios_lpr.model import registry
 from helios_lpr.training.checkpoint import load_model, read_checkpoint
-
-
-def write_place(split, place: str, sessions: int, sensors: tuple[str, ...], rng) -> None:
-    """Scans of a landmark world along x (5 m apart), in the sensor frame, 8192 points each."""
-    world = rng.uniform([-20, -30, 0], [80, 30, 10], (2000, 3))
-    for s in range(1, sessions + 1):
-        for sensor in sensors:
-            xs = np.arange(0.0, 60.0, 5.0) + 0.7 * s
-            scans, poses = [], []
-            for x in xs:
-                local = world - np.array([x, 0.0, 0.0])
-                near = local[np.linalg.norm(local[:, :2], axis=1) < 40.0]
-                if sensor == "Aeva":  # a narrow forward field of view
-                    near = near[near[:, 0] > np.abs(near[:, 1])]
-                pick = near[rng.integers(len(near), size=8192)]
-                scans.append(np.c_[pick / 100.0, np.full(8192, 0.5)].astype(np.float32))
-                pose = np.eye(4)
-                pose[0, 3] = x
-                poses.append(pose)
-            stamps = 1_700_000_000_000_000_000 + np.arange(len(xs), dtype=np.int64) * 10**9
-            write_sequence(split / f"{place}{s:02d}-{sensor}", stamps, scans,
-                           np.c_[xs, np.zeros_like(xs)], np.stack(poses))
 
 
 @pytest.fixture

@@ -50,7 +50,8 @@ def test_fit_writes_the_run_folder_and_follows_the_schedule(tmp_path, monkeypatc
     trainer = make_trainer(run)
     rows = trainer.fit()
     assert {p.name for p in run.iterdir()} == {
-        "config.yaml", "last.safetensors", "best.safetensors", "metrics.csv", "steps.csv"
+        "config.yaml", "last.safetensors", "best.safetensors", "metrics.csv", "steps.csv",
+        "curves.png",
     }
     metrics = read_csv(run / "metrics.csv")
     assert [int(r["epoch"]) for r in metrics] == [1, 2, 3] == [r["epoch"] for r in rows]
@@ -82,6 +83,16 @@ def test_training_reduces_the_loss(tmp_path):
     rows = trainer.fit()
     assert rows[-1]["loss"] < 0.7 * rows[0]["loss"]
     assert rows[-1]["val_ar1"] > rows[0]["val_ar1"] + 0.3
+
+
+def test_val_before_logs_the_untrained_network_as_epoch_0_but_never_as_best(tmp_path):
+    run = tmp_path / "run"
+    trainer = make_trainer(run, ["train.val_before=true", "train.epochs=1"])
+    rows = trainer.fit()
+    assert [r["epoch"] for r in rows] == [0, 1] and rows[0]["steps"] == 0
+    assert 0.0 <= rows[0]["val_ar1"] <= 1.0
+    assert [int(r["epoch"]) for r in read_csv(run / "metrics.csv")] == [0, 1]
+    assert trainer.state.best_epoch == 1
 
 
 def test_time_budget_stops_mid_epoch_and_resume_finishes(tmp_path):
@@ -154,3 +165,15 @@ def test_sigkill_mid_epoch_then_resume_equals_an_uninterrupted_run(tmp_path):
     drop = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]  # noqa: E731
     assert drop(read_csv(full / "metrics.csv")) == drop(read_csv(broken / "metrics.csv"))
     assert read_csv(full / "steps.csv") == read_csv(broken / "steps.csv")
+
+
+def test_training_curves_png_is_drawn_from_the_run_logs(tmp_path):
+    from helios_lpr.training.plot import plot_training_curves
+
+    steps = "step,epoch,loss,tsap\n1,1,0.5,0.6\n2,1,0.4,0.5\n3,2,0.3,0.4\n"
+    (tmp_path / "steps.csv").write_text(steps)
+    (tmp_path / "metrics.csv").write_text("epoch,steps,val_ar1\n1,2,0.31\n2,1,0.42\n")
+    out = plot_training_curves({"run": tmp_path}, tmp_path / "c.png", {"untrained": 0.3})
+    assert out.stat().st_size > 5000 and out.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="not a training run"):
+        plot_training_curves(tmp_path / "missing", tmp_path / "d.png")

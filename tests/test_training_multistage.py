@@ -47,7 +47,8 @@ def test_multistage_equals_plain_full_batch_backward(kind):
         assert a.abs().sum() > 0
 
 
-def test_multistage_with_bn_and_dropout_equals_chunked_backward():
+@pytest.mark.parametrize("chunk", [5, 12])  # 12 = the whole batch: the single-pass path
+def test_multistage_with_bn_and_dropout_equals_chunked_backward(chunk):
     pts, masks = batch()
     loss_fn = build_loss(LossConfig(kind="helios", tsap_tau=0.1))
     torch.manual_seed(0)
@@ -56,15 +57,18 @@ def test_multistage_with_bn_and_dropout_equals_chunked_backward():
     reference.load_state_dict(model.state_dict())
     # Reference: each chunk forwarded once with a graph, in the same RNG order, one backward.
     torch.manual_seed(7)
-    out = torch.cat([reference(pts[i : i + 5]) for i in range(0, len(pts), 5)])
+    out = torch.cat([reference(pts[i : i + chunk]) for i in range(0, len(pts), chunk)])
+    ref_next = torch.rand(3)
     ref_loss, _ = loss_fn(out, masks)
     ref_loss.backward()
     torch.manual_seed(7)
-    loss, _ = multistage_step(model, pts, loss_fn, masks, chunk_size=5)
+    loss, _ = multistage_step(model, pts, loss_fn, masks, chunk_size=chunk)
     assert loss.item() == pytest.approx(ref_loss.item(), abs=1e-6)
     for a, b in zip(grads(model), grads(reference), strict=True):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
-    # BN running statistics moved exactly as in the reference (once per chunk, not twice).
+    # The RNG continues as after one forward per chunk, and the BN running statistics moved
+    # exactly as in the reference (once per chunk, not twice).
+    assert torch.equal(torch.rand(3), ref_next)
     for (name, a), (_, b) in zip(model.state_dict().items(), reference.state_dict().items(),
                                  strict=True):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=0, msg=name)

@@ -104,6 +104,7 @@ class TrainConfig(Section):
     batch_size: int = 2048
     chunk_size: int = 64  # multistage backprop chunk
     val_every: int = 1
+    val_before: bool = False  # validate the untrained network first: metrics.csv row "epoch 0"
     val_batch_size: int = 64
     seed: int = 0
     workers: int = 0

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from helios_lpr.config import HeliosConfig, apply_overrides
+from helios_lpr.config import HeliosConfig, apply_overrides, load_config
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +73,7 @@ DEMO_PRESETS: dict[str, DemoPreset] = {
         "demo",
         epochs=12,
         minutes_per_method=2.0,
-        batch_size=64,
+        batch_size=32,  # one chunk: the single-pass step, ~1/3 cheaper than multistage (CPU)
         chunk_size=32,
         milestones=(8,),
         runtime_scans=10,
@@ -120,6 +120,8 @@ def training_config(preset: DemoPreset, method: str, seed: int = 0) -> HeliosCon
             f"train.milestones={milestones}",
             f"train.seed={seed}",
             "train.device=cpu",
+            # the curve of HeLiOS-S starts at the untrained network (one extra validation)
+            f"train.val_before={str(method == 'helios-s').lower()}",
         ],
     )
 
@@ -162,6 +164,12 @@ def ensure_trained(data_dir: Path, run_dir: Path, config: HeliosConfig, progress
     from helios_lpr.training.loop import train
 
     done = run_dir / "done.json"
+    written = run_dir / "config.yaml"
+    if written.exists() and load_config(written) != config:
+        raise ValueError(
+            f"{run_dir} was trained with another config (budget, loss or seed) than this demo "
+            "asks for: choose another --out or delete the folder"
+        )
     if not done.exists():
         resume = (run_dir / "last.safetensors").exists()
         rows = train(
@@ -382,6 +390,7 @@ def run_demo(
         extra["sim_to_real"] = {
             k: check[k] for k in ("pairs", "nearest_aeva", "correct", "n", "accuracy", "chance")
         }
+    curves = {f"Training curves: {m}": out / "runs" / m / "curves.png" for m in learned}
     files = write_report(
         results,
         out / "report",
@@ -389,5 +398,6 @@ def run_demo(
         extra=extra,
         runtime=runtime,
         title=f"helios demo ({preset})",
+        figures={k: v for k, v in curves.items() if v.is_file()},
     )
     return DemoResult(out, table_markdown(results), files["html"], results, timings, check)

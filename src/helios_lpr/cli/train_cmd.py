@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import typer
@@ -33,7 +34,8 @@ def train_cmd(
 
     Missing overlap matrices (DATA/<split>/overlap_<Place>.npz) and tuples (DATA/train/tuples.npz)
     are computed and cached first. RUN receives config.yaml, last.safetensors, best.safetensors,
-    metrics.csv (one row per epoch: loss terms, lr, val_ar1) and steps.csv (one row per step).
+    metrics.csv (one row per epoch: loss terms, lr, val_ar1), steps.csv (one row per step) and
+    curves.png (loss per step, validation AR@1 per epoch).
 
     Examples:\n
       helios train --data data --model helios-s --epochs 80 --out runs/helios-s\n
@@ -86,7 +88,8 @@ def _train(cfg, data: Path, run_dir: Path, resume: bool, progress: bool) -> None
     from helios_lpr.training.loop import train
 
     rows = train(cfg, data, run_dir, resume=resume, progress=progress)
-    if rows:
+    # Under torchrun every rank returns its rows; only rank 0 validated, and one line is enough.
+    if rows and int(os.environ.get("RANK", "0")) == 0:
         last = rows[-1]
         val = f", val AR@1 {last['val_ar1']:.3f}" if "val_ar1" in last else ""
         typer.echo(f"{run_dir}: epoch {last['epoch']}, loss {last['loss']:.4f}{val}")

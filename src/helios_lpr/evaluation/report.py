@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import shutil
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -259,6 +260,7 @@ def write_report(
     extra: Mapping[str, Any] | None = None,
     runtime: Mapping[str, Any] | None = None,
     title: str = "HeLiOS evaluation",
+    figures: Mapping[str, str | Path] | None = None,
 ) -> dict[str, Path]:
     """Write metrics.json, table.md, recall.png, pr.png, map_<method>.png and report.html.
 
@@ -267,6 +269,7 @@ def write_report(
     extra: JSON-serialisable notes stored in metrics.json and shown in the page (config, seeds,
       ...).
     runtime: {method: RuntimeReport or its to_dict()} for the Table V runtime table.
+    figures: {heading: PNG} drawn elsewhere (e.g. training curves), copied next to the page.
     """
     methods = _as_methods(results)
     out = Path(out_dir)
@@ -292,12 +295,23 @@ def write_report(
         if path is not None:
             files[f"map:{name}"] = path
             maps.append((name, path))
+    shown = []
+    for i, (heading, source) in enumerate((figures or {}).items()):
+        source = Path(source)
+        if not source.is_file():
+            raise ValueError(f"report figure {heading!r}: {source} does not exist")
+        target = out / f"figure_{i}_{_slug(heading)}.png"
+        shutil.copyfile(source, target)
+        files[f"figure:{heading}"] = target
+        shown.append((heading, target))
     files["html"] = out / "report.html"
-    files["html"].write_text(_render_html(methods, maps, files, metrics, runtime, extra, title))
+    files["html"].write_text(
+        _render_html(methods, maps, files, metrics, runtime, extra, title, shown)
+    )
     return files
 
 
-def _render_html(methods, maps, files, metrics, runtime, extra, title) -> str:
+def _render_html(methods, maps, files, metrics, runtime, extra, title, figures=()) -> str:
     header, rows = table_rows(methods)
     f1_rows = []
     for name, m in metrics["methods"].items():
@@ -341,6 +355,8 @@ def _render_html(methods, maps, files, metrics, runtime, extra, title) -> str:
     ]
     for name, path in maps:
         parts += [f"<h2>Top-1 retrievals on the map: {html.escape(name)}</h2>", _img(path)]
+    for heading, path in figures:
+        parts += [f"<h2>{html.escape(heading)}</h2>", _img(path)]
     if extra:
         parts += [
             "<h2>Notes</h2><pre>"

@@ -240,6 +240,16 @@ class Trainer:
         self._write_logs()
         return row
 
+    def _validate_untrained(self) -> None:
+        """Row "epoch 0": where the curve starts (it never becomes the best checkpoint)."""
+        row: dict[str, Any] = {"epoch": 0, "steps": 0, "complete": True,
+                               "lr": self.optimizer.param_groups[0]["lr"]}
+        if self.validate is not None and self.dist.is_main:
+            row.update(self.validate(unwrap(self.model)))
+        distributed.barrier()
+        self.state.epoch_rows = [row]
+        self._write_logs()
+
     def _update_best(self, row: dict[str, Any]) -> None:
         metric = row.get("val_ar1")
         better = metric is not None and (
@@ -265,6 +275,8 @@ class Trainer:
         if self.dist.is_main:  # the resolved config of this invocation (--resume may extend it)
             write_config(self.config, self.run_dir / "config.yaml")
         budget_s = None if max_minutes is None else max_minutes * 60.0
+        if self.cfg.val_before and self.state.global_step == 0 and not self.state.epoch_rows:
+            self._validate_untrained()
         start = time.monotonic()
         stop = False
         while self.sampler.epoch < self.cfg.epochs and not stop:
@@ -297,6 +309,10 @@ class Trainer:
                         for k, v in row.items()
                     )
                 )
+        if self.dist.is_main:
+            from helios_lpr.training.plot import plot_training_curves
+
+            plot_training_curves(self.run_dir, self.run_dir / "curves.png")
         return list(self.state.epoch_rows or [])
 
     def _record_step(self, terms: dict[str, float]) -> None:

@@ -88,6 +88,8 @@ def multistage_step(
     """
     device = masks.positive.device
     slices = _chunks(len(points), chunk_size)
+    if len(slices) == 1:
+        return _single_pass_step(model, points, loss_fn, masks, autocast)
     states, stage1 = [], []
     # Stage 1: embeddings without a graph.
     with torch.no_grad(), frozen_batchnorm_stats(model):
@@ -113,4 +115,25 @@ def multistage_step(
                 out = model(points[chunk]).float()
             out.backward(grad[chunk])
     _set_rng_state(final_state, device)
+    return loss.detach(), terms
+
+
+def _single_pass_step(
+    model: nn.Module,
+    points: list[torch.Tensor],
+    loss_fn: LossFn,
+    masks: BatchMasks,
+    autocast: Callable[[], contextlib.AbstractContextManager[Any]],
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The share fits one chunk: keep stage 1's graph instead of re-forwarding (about 1/3 less
+    work). Same gradient, same dropout draws and the same single BN statistics update as stages
+    1-3 with one chunk."""
+    with autocast():
+        local = model(points).float()  # (b_local, D)
+    full, mine = gather_embeddings(local.detach())
+    full = full.requires_grad_(True)
+    loss, terms = loss_fn(full, masks)
+    loss.backward()
+    world = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+    local.backward(full.grad[mine] * world)
     return loss.detach(), terms

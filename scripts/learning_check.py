@@ -1,0 +1,121 @@
+"""Does a short CPU training run beat the untrained network and SOLID? (issue 6's acceptance check)
+
+Trains one model on DATA/train with per-epoch validation on DATA/val (starting from the untrained
+network), then evaluates the best checkpoint, the same network untrained, SOLID and Scan Context on
+DATA/test under the benchmark protocol. Writes OUT/curves.png (loss per step, validation AR@1 per
+epoch with SOLID's and the untrained network's validation AR@1 as reference lines), OUT/table.md
+and OUT/summary.json.
+
+Example (the demo preset's data, as written by `helios demo`):
+
+    python scripts/learning_check.py --data runs/demo/data --out runs/learning_check --epochs 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+
+def evaluate_split(split_root: Path, describer, retriever) -> object:
+    from helios_lpr.config import HeliosConfig
+    from helios_lpr.evaluation import evaluate
+    from helios_lpr.evaluation.descriptors import describe_location
+    from helios_lpr.evaluation.protocol import merge_results
+    from helios_lpr.io import list_places, load_location
+    from helios_lpr.overlap import load_overlap
+
+    results = []
+    for place in list_places(split_root):
+        location = load_location(split_root, place)
+        overlap = load_overlap(split_root / f"overlap_{place}.npz", location)
+        desc = describe_location(location, describer, progress=False)
+        results.append(evaluate(desc, overlap, location, HeliosConfig().eval, retriever=retriever))
+    return merge_results(results) if len(results) > 1 else results[0]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--data", type=Path, required=True, help="dataset with train/ val/ test/")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--model", default="helios-s")
+    parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    from helios_lpr.config import apply_overrides
+    from helios_lpr.demo import METHOD_LOSS, get_preset, training_config
+    from helios_lpr.evaluation.descriptors import (
+        handcrafted_describer,
+        method_retriever,
+        model_describer,
+    )
+    from helios_lpr.evaluation.report import table_markdown
+    from helios_lpr.handcrafted import METHODS
+    from helios_lpr.model import build_model
+    from helios_lpr.training.checkpoint import load_model
+    from helios_lpr.training.loop import train
+    from helios_lpr.training.plot import plot_training_curves
+    from helios_lpr.training.validation import mean_ar1
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    config = apply_overrides(
+        training_config(get_preset("demo"), args.model, args.seed),
+        [f"train.epochs={args.epochs}", "train.max_minutes=null", "train.milestones=[1000]",
+         f"train.batch_size={args.batch}", f"train.chunk_size={args.batch}",
+         "train.val_before=true", f"loss.kind={METHOD_LOSS[args.model]}"],
+    )
+    run = args.out / "run"
+    start, cpu = time.perf_counter(), time.process_time()
+    if not (run / "done.json").exists():
+        train(config, args.data, run, resume=(run / "last.safetensors").exists(), progress=True)
+        (run / "done.json").write_text("{}")
+    train_s, train_cpu_s = time.perf_counter() - start, time.process_time() - cpu
+
+    torch.manual_seed(args.seed)  # the same initial weights the run started from
+    describers = {
+        f"{args.model} (trained)": (model_describer(load_model(run / "best.safetensors")), None),
+        f"{args.model} (untrained)": (model_describer(build_model(args.model)), None),
+        "solid": (handcrafted_describer(METHODS["solid"]), method_retriever(METHODS["solid"])),
+        "scancontext": (handcrafted_describer(METHODS["scancontext"]),
+                        method_retriever(METHODS["scancontext"])),
+    }
+    results, summary = {}, {}
+    for name, (describer, retriever) in describers.items():
+        result = evaluate_split(args.data / "test", describer, retriever)
+        result.method = name
+        results[name] = result
+        summary[name] = {"test_mean_ar1": mean_ar1(result)}
+    for name in ("solid", f"{args.model} (untrained)"):
+        describer, retriever = describers[name]
+        summary[name]["val_mean_ar1"] = mean_ar1(evaluate_split(args.data / "val", describer,
+                                                               retriever))
+    epochs = _rows(run)
+    summary["run"] = {"train_wall_s": round(train_s, 1), "train_cpu_s": round(train_cpu_s, 1),
+                      "threads": torch.get_num_threads(), "epochs": epochs}
+    plot_training_curves({args.model: run}, args.out / "curves.png",
+                         {"SOLID (val)": summary["solid"]["val_mean_ar1"]})
+    (args.out / "table.md").write_text(table_markdown(results) + "\n\nmean AR@1 over the cells: "
+                                       + ", ".join(f"{k} {v['test_mean_ar1']:.3f}"
+                                                   for k, v in summary.items() if k != "run"))
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print((args.out / "table.md").read_text())
+    print(json.dumps({k: v for k, v in summary.items() if k != "run"}, indent=1))
+    curves = args.out / "curves.png"
+    print(f"training: {train_s:.0f} s wall, {train_cpu_s:.0f} s CPU; curves: {curves}")
+
+
+def _rows(run: Path) -> list[dict]:
+    import csv
+
+    with (run / "metrics.csv").open() as handle:
+        return list(csv.DictReader(handle))
+
+
+if __name__ == "__main__":
+    main()
