@@ -144,3 +144,15 @@ def test_tiny_preset_through_the_cli_is_deterministic(tmp_path):
 def test_parallel_workers_write_the_same_files(mini_root, tmp_path):
     parallel = simulate(MINI, tmp_path / "par", seed=3, progress=False, workers=2)
     assert _files(mini_root) == _files(parallel)
+
+
+def test_a_place_subset_writes_the_same_files_as_the_full_dataset(mini_root, tmp_path):
+    subset = simulate(MINI, tmp_path / "sub", seed=3, progress=False, places=["Tiny"])
+    files = _files(subset)
+    manifest = json.loads(files.pop(next(k for k in files if k.name == "dataset.json")))
+    assert manifest["places_written"] == ["Tiny"] and list(manifest["splits"]) == ["test"]
+    full = _files(mini_root)
+    assert files and all(full[k] == v for k, v in files.items())  # keyed by the preset's index
+    assert not any(str(k).startswith("train") for k in files)
+    with pytest.raises(ValueError, match="no place"):
+        simulate(MINI, tmp_path / "bad", places=["Nowhere"])

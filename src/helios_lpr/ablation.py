@@ -169,6 +169,7 @@ def variant_config(variant: Variant, budget: Budget) -> HeliosConfig:
                         runtime_scans=budget.runtime_scans)
     config = training_config(preset, budget.model, budget.seed)
     budget_overrides = ["train.max_minutes=null"] if budget.minutes is None else []
+    budget_overrides.append("train.val_before=false")  # every variant starts from the same init
     try:
         return apply_overrides(config, [*budget_overrides, *variant.overrides])
     except ValueError as exc:

@@ -30,8 +30,13 @@ from helios_lpr.config import HeliosConfig, apply_overrides, load_config
 
 log = logging.getLogger(__name__)
 
-LEARNED_DEFAULT = ("helios-s", "minkloc3dv2", "pointnetvlad")
+# The paper's two strongest learned methods; the others (PointNetVLAD alone costs ~4 min of CPU
+# here) are one `--methods` away and share the run folder's cached stages.
+LEARNED_DEFAULT = ("helios-s", "minkloc3dv2")
 HANDCRAFTED_DEFAULT = ("solid", "scancontext")
+# `--methods all`: every method of the paper's Table I (HeLiOS as its CPU-sized HeLiOS-S)
+ALL_METHODS = ("helios-s", "minkloc3dv2", "pointnetvlad", "logg3d", "casspr", "crossloc3d",
+               "solid", "scancontext")
 UNTRAINED_REFERENCE = "helios-s (untrained)"
 
 # The loss each method was published with (PROTOCOL.md 5); HeLiOS uses TSAP + guided triplet.
@@ -120,8 +125,7 @@ def training_config(preset: DemoPreset, method: str, seed: int = 0) -> HeliosCon
             f"train.milestones={milestones}",
             f"train.seed={seed}",
             "train.device=cpu",
-            # the curve of HeLiOS-S starts at the untrained network (one extra validation)
-            f"train.val_before={str(method == 'helios-s').lower()}",
+            "train.val_before=true",  # curves start at the untrained network: did training help?
         ],
     )
 
@@ -133,10 +137,13 @@ def ensure_dataset(data_dir: Path, preset: DemoPreset, seed: int, progress: bool
     manifest = data_dir / "dataset.json"
     if manifest.exists():
         meta = json.loads(manifest.read_text())
-        if meta.get("preset") == preset.sim_preset and meta.get("seed") == seed:
+        written = meta.get("places_written")  # a `simulate --places` subset lists fewer places
+        complete = written is None or len(written) == len(meta.get("spec", {}).get("places", []))
+        if meta.get("preset") == preset.sim_preset and meta.get("seed") == seed and complete:
             return data_dir
         raise ValueError(
-            f"{data_dir} holds preset {meta.get('preset')!r} seed {meta.get('seed')!r}, not "
+            f"{data_dir} holds preset {meta.get('preset')!r} seed {meta.get('seed')!r} "
+            f"(places {written or 'all'}), not "
             f"{preset.sim_preset!r} seed {seed}: choose another --out or delete it"
         )
     return simulate(
@@ -315,6 +322,8 @@ def run_demo(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     methods = list(methods) if methods else [*LEARNED_DEFAULT, *HANDCRAFTED_DEFAULT]
+    if methods == ["all"]:
+        methods = list(ALL_METHODS)
     unknown = [m for m in methods if m not in METHODS and m not in list_models()]
     if unknown:
         raise ValueError(

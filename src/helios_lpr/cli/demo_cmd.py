@@ -19,7 +19,7 @@ def demo_cmd(
         "",
         "--methods",
         help="Comma-separated methods "
-        "(default: helios-s,minkloc3dv2,pointnetvlad,solid,scancontext).",
+        "(default: helios-s,minkloc3dv2,solid,scancontext; 'all': every Table I method).",
     ),
     seed: int = typer.Option(0, "--seed", help="Simulation and training seed."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
@@ -29,7 +29,8 @@ def demo_cmd(
     Examples:\n
       helios demo                                  # the default, about 15 minutes on 2 CPU cores\n
       helios demo --preset tiny --out runs/tiny    # the whole path in about a minute\n
-      helios demo --methods helios-s,solid         # a subset of methods
+      helios demo --methods helios-s,solid         # a subset of methods\n
+      helios demo --methods all                    # every Table I method (reuses the cache)
     """
     import logging
 

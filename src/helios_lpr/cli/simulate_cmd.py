@@ -27,6 +27,10 @@ def simulate_cmd(
     place: str | None = typer.Option(
         None, "--place", help="Place to preview (default: the first)."
     ),
+    places: str = typer.Option(
+        "", "--places", help="Comma-separated places to write (default: all); their files equal "
+        "those of the full dataset."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     raw: bool = typer.Option(
         False, "--raw", help="Also write full-resolution HeLiPR raw frames under raw/."
@@ -39,6 +43,7 @@ def simulate_cmd(
     Examples:\n
       helios simulate --preset demo --out data/demo\n
       helios simulate --preset paper --out /data/helios_sim --workers 8 --seed 1\n
+      helios simulate --preset paper --places Town --out data/simhelipr_town   # one test place\n
       helios simulate --preset demo --out previews --preview --place Town
     """
     from helios_lpr.simulation.presets import PRESETS
@@ -59,8 +64,10 @@ def simulate_cmd(
             return
         from helios_lpr.simulation import simulate
 
+        chosen = [p.strip() for p in places.split(",") if p.strip()] or None
         root = simulate(
-            preset, out, seed=seed, progress=progress, workers=workers, write_raw=raw or None
+            preset, out, seed=seed, progress=progress, workers=workers, write_raw=raw or None,
+            places=chosen,
         )
     except (OSError, ValueError) as exc:
         fail(str(exc))

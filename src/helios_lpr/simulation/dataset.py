@@ -14,7 +14,7 @@ number of workers or on the order of the work: the same seed gives byte-identica
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -158,17 +158,25 @@ def simulate(
     progress: bool = True,
     workers: int = 1,
     write_raw: bool | None = None,
+    places: Sequence[str] | None = None,
 ) -> Path:
     """Write a simulated dataset root (`dataset.json` + `<split>/<Place><NN>-<Sensor>/`).
 
     workers > 1 simulates places in parallel processes (same files as workers = 1). write_raw
-    (default: the spec's) adds full-resolution HeLiPR raw frames under `raw/`. Returns the root.
+    (default: the spec's) adds full-resolution HeLiPR raw frames under `raw/`. places: simulate
+    only these places of the preset; their files are identical to those of the full dataset
+    (every random stream is keyed by the place's index in the preset). Returns the root.
     """
     from tqdm import tqdm
 
     spec = get_preset(preset_or_spec) if isinstance(preset_or_spec, str) else preset_or_spec
     for name in spec.sensors:
         get_sensor(name)  # fail before any work on an unknown sensor
+    names = [p.name for p in spec.places]
+    unknown = sorted(set(places or ()) - set(names))
+    if unknown:
+        raise ValueError(f"preset {spec.name}: no place {unknown}; places: {', '.join(names)}")
+    chosen = [(i, p) for i, p in enumerate(spec.places) if places is None or p.name in places]
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
     raw = spec.write_raw if write_raw is None else write_raw
@@ -177,12 +185,12 @@ def simulate(
         # One place at a time (worlds of the paper preset are large); the bar total is an estimate
         # from the route lengths, corrected at the end.
         total = len(spec.sensors) * sum(
-            p.sessions * (int(p.route_m / spec.keyframe_m) + 1) for p in spec.places
+            p.sessions * (int(p.route_m / spec.keyframe_m) + 1) for _, p in chosen
         )
         with tqdm(
             total=total, desc=f"simulate {spec.name}", unit="scan", disable=not progress
         ) as bar:
-            for i, place in enumerate(spec.places):
+            for i, place in chosen:
                 plan = plan_place(place, i, seed, spec.keyframe_m)
                 entries[place.name] = write_place(
                     plan, i, seed, root, spec.sensors, bar.update, raw, spec.voxel_search
@@ -192,7 +200,7 @@ def simulate(
     else:
         jobs = [
             (p, i, seed, str(root), spec.sensors, spec.keyframe_m, raw, spec.voxel_search)
-            for i, p in enumerate(spec.places)
+            for i, p in chosen
         ]
         with (
             ProcessPoolExecutor(max_workers=workers) as pool,
@@ -212,7 +220,9 @@ def write_manifest(root: Path, spec: DatasetSpec, seed: int, entries: dict[str, 
     counts."""
     splits: dict[str, dict] = {}
     for place in spec.places:
-        entry = entries[place.name]
+        entry = entries.get(place.name)
+        if entry is None:  # simulate(places=...) wrote a subset
+            continue
         splits.setdefault(place.split, {})[place.name] = {
             "kind": entry["kind"],
             "sessions": entry["sessions"],
@@ -225,6 +235,7 @@ def write_manifest(root: Path, spec: DatasetSpec, seed: int, entries: dict[str, 
         "sensors": list(spec.sensors),
         "keyframe_m": spec.keyframe_m,
         "splits": splits,
+        "places_written": [p.name for p in spec.places if p.name in entries],
         "spec": spec.to_dict(),
     }
     path = root / "dataset.json"
