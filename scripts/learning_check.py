@@ -77,10 +77,12 @@ def main() -> None:
         (run / "done.json").write_text("{}")
     train_s, train_cpu_s = time.perf_counter() - start, time.process_time() - cpu
 
-    torch.manual_seed(args.seed)  # the same initial weights the run started from
+    trained = load_model(run / "best.safetensors")
+    torch.manual_seed(args.seed)  # the initial weights the run started from (as train() seeds)
+    untrained = build_model(args.model)
     describers = {
-        f"{args.model} (trained)": (model_describer(load_model(run / "best.safetensors")), None),
-        f"{args.model} (untrained)": (model_describer(build_model(args.model)), None),
+        f"{args.model} (trained)": (model_describer(trained), None),
+        f"{args.model} (untrained)": (model_describer(untrained), None),
         "solid": (handcrafted_describer(METHODS["solid"]), method_retriever(METHODS["solid"])),
         "scancontext": (handcrafted_describer(METHODS["scancontext"]),
                         method_retriever(METHODS["scancontext"])),

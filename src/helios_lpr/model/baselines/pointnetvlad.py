@@ -40,9 +40,83 @@ def shared_mlp(channels: list[int], batch_norm: bool, last_relu: bool = True) ->
 
 
 def segment_max(x: torch.Tensor, counts: list[int]) -> torch.Tensor:
-    """Per-scan max over points of scan-ordered packed rows: (N, C) -> (B, C); empty scans get 0."""
+    """Per-scan max over points of scan-ordered packed rows: (N, C) -> (B, C); empty scans get 0.
+
+    ``amax`` rather than ``max(dim=0)``: the same values, an order of magnitude faster on CPU (no
+    argmax); at exact ties the gradient is split among the tied rows instead of going to one.
+    """
     empty = x.new_zeros(x.shape[1])
-    return torch.stack([part.max(dim=0).values if len(part) else empty for part in x.split(counts)])
+    return torch.stack([part.amax(dim=0) if len(part) else empty for part in x.split(counts)])
+
+
+# Rows of x per chunk of the fused linear + max: (C, rows) fp32 products of at most ~16 MB.
+_LINEAR_MAX_CHUNK_ELEMENTS = 1 << 22
+
+
+class _LinearSegmentMax(torch.autograd.Function):
+    """Per-scan max over rows of ``x W^T + b`` without materialising the (N, C) products.
+
+    Forward evaluates the products in chunks of rows (as (C, rows), so the max runs over the
+    contiguous dimension) and keeps, per scan and channel, the value and the row that attains it.
+    Backward routes each gradient entry to that row only (as ``torch.max(dim=0)``), which costs a
+    (B, C, C_in) gather instead of the two dense (N, C) x (C, C_in) products of the unfused layers.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, counts: list[int]):
+        c = weight.shape[0]
+        step = max(1, _LINEAR_MAX_CHUNK_ELEMENTS // max(1, c))
+        out = x.new_zeros(len(counts), c)  # empty scans: 0, no gradient
+        arg = torch.zeros(len(counts), c, dtype=torch.int64, device=x.device)
+        start = 0
+        for b, n in enumerate(counts):
+            best = best_row = None
+            for r0 in range(start, start + n, step):
+                rows = x[r0 : min(r0 + step, start + n)]
+                if bias is None:
+                    z = weight @ rows.t()  # (C, rows)
+                else:
+                    z = torch.addmm(bias[:, None], weight, rows.t())
+                value, row = z.max(dim=1)
+                row = row + r0
+                if best is None:
+                    best, best_row = value, row
+                else:  # the earlier row wins ties; NaN propagates as in torch.max
+                    better = (value > best) | value.isnan()
+                    best = torch.where(better, value, best)
+                    best_row = torch.where(better, row, best_row)
+            if best is not None:
+                out[b], arg[b] = best, best_row
+            start += n
+        ctx.save_for_backward(x, weight, arg)
+        ctx.nonempty = [n > 0 for n in counts]
+        ctx.has_bias = bias is not None
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        x, weight, arg = ctx.saved_tensors
+        nonempty = torch.tensor(ctx.nonempty, dtype=grad_out.dtype, device=grad_out.device)
+        g = grad_out * nonempty[:, None]  # (B, C); empty scans have no row to receive it
+        b, c = g.shape
+        index = arg.reshape(-1)
+        grad_x = grad_weight = grad_bias = None
+        if ctx.needs_input_grad[0]:
+            contrib = (g[:, :, None] * weight[None].to(g.dtype)).reshape(b * c, -1)  # (B C, C_in)
+            grad_x = torch.zeros_like(x).index_add_(0, index, contrib.to(x.dtype))
+        if ctx.needs_input_grad[1]:
+            rows = x.index_select(0, index).view(b, c, -1).to(g.dtype)  # (B, C, C_in)
+            grad_weight = torch.einsum("bc,bci->ci", g, rows).to(weight.dtype)
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_bias = g.sum(dim=0).to(weight.dtype)
+        return grad_x, grad_weight, grad_bias, None
+
+
+def linear_segment_max(x: torch.Tensor, linear: nn.Linear, counts: list[int]) -> torch.Tensor:
+    """``segment_max(linear(x), counts)`` (values equal; gradient as ``torch.max(dim=0)``'s, i.e.
+    to one row at exact ties), without the (N, C) intermediate: (N, C_in) -> (B, C)."""
+    return _LinearSegmentMax.apply(x, linear.weight, linear.bias, list(counts))
 
 
 class TNet(nn.Module):
@@ -58,7 +132,12 @@ class TNet(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def forward(self, x: torch.Tensor, counts: list[int]) -> torch.Tensor:
-        pooled = segment_max(self.point_mlp(x), counts)  # (B, 1024)
+        # segment_max(point_mlp(x)) computed as relu(max(last linear)) (relu is monotone, so the
+        # values are equal) by the fused linear + max: no (N, 1024) products, cheap backward.
+        *hidden, last, relu = self.point_mlp
+        for layer in hidden:
+            x = layer(x)
+        pooled = relu(linear_segment_max(x, last, counts))  # (B, 1024)
         delta = self.out(self.head(pooled)).view(len(counts), self.k, self.k)
         return delta + torch.eye(self.k, dtype=x.dtype, device=x.device)
 
