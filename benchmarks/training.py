@@ -1,5 +1,6 @@
 """Training throughput: scans/s of one multistage step (stage 1 + loss + stage 3 + Adam) per model,
-against a forward-only pass (eval mode, no grad) of the same scans measured in the same run.
+against a forward-only pass (eval mode, no grad) of the same scans measured in the same run, and
+the single-pass step (the whole batch as one chunk: stage 1's graph is kept, no re-forward).
 
     python benchmarks/training.py                          # helios-s and helios, CPU
     python benchmarks/training.py --batch 16 --chunk 8 --models helios-s --device cuda
@@ -86,24 +87,35 @@ def bench(name: str, scans: list[np.ndarray], args: argparse.Namespace) -> dict[
                 model(points[k : k + args.chunk])
         sync(device)
 
-    def train_step() -> None:
+    def train_step(chunk: int) -> None:
         model.train()
         optimizer.zero_grad(set_to_none=True)
-        multistage_step(model, points, loss_fn, masks, args.chunk)
+        multistage_step(model, points, loss_fn, masks, chunk)
         optimizer.step()
         sync(device)
 
+    def multistage() -> None:
+        train_step(args.chunk)
+
+    def single_pass() -> None:
+        train_step(len(points))
+
     forward_only()  # warm-up (allocators, caches)
-    train_step()
-    t_fwd, t_train = [], []
-    for _ in range(args.repeats):  # alternate so load changes hit both alike
+    multistage()
+    single_pass()
+    t_fwd, t_train, t_single = [], [], []
+    for _ in range(args.repeats):  # alternate so load changes hit all alike
         t_fwd.append(timed(forward_only, 1))
-        t_train.append(timed(train_step, 1))
+        t_train.append(timed(multistage, 1))
+        t_single.append(timed(single_pass, 1))
     fwd, train = float(np.median(t_fwd)), float(np.median(t_train))
+    single = float(np.median(t_single))
     return {
         "forward_scans_s": len(points) / fwd,
         "train_scans_s": len(points) / train,
+        "single_scans_s": len(points) / single,
         "ratio": train / fwd,
+        "single_ratio": single / train,
     }
 
 
@@ -126,12 +138,16 @@ def main() -> None:
         f"device {args.device}, threads {torch.get_num_threads()}, batch {args.batch}, "
         f"chunk {args.chunk}, repeats {args.repeats}"
     )
-    print("| model | forward-only scans/s | training scans/s | ratio train/forward time |")
-    print("|---|---|---|---|")
+    print(
+        "| model | forward-only scans/s | multistage training scans/s | ratio train/forward time "
+        "| single-pass training scans/s | ratio single-pass/multistage time |"
+    )
+    print("|---|---|---|---|---|---|")
     for name in args.models:
         r = bench(name, scans, args)
         print(
-            f"| {name} | {r['forward_scans_s']:.2f} | {r['train_scans_s']:.2f} | {r['ratio']:.2f} |"
+            f"| {name} | {r['forward_scans_s']:.2f} | {r['train_scans_s']:.2f} | {r['ratio']:.2f} "
+            f"| {r['single_scans_s']:.2f} | {r['single_ratio']:.2f} |"
         )
 
 

@@ -112,6 +112,10 @@ def test_write_report_multi_method(results, tmp_path):
         write_report(town, tmp_path / "r2", figures={"x": tmp_path / "missing.png"})
     assert "Runtime per scan" in page and "12.4" in page
     assert files["table"].read_text() == table_markdown(town)
+    # A rerun with fewer methods into the same folder leaves no picture of the old set behind.
+    write_report({"good": town["good"]}, tmp_path / "report", location=locs)
+    assert [p.name for p in (tmp_path / "report").glob("map_*.png")] == ["map_0_good.png"]
+    assert not list((tmp_path / "report").glob("figure_*.png"))
 
 
 def test_good_descriptors_score_higher_than_poor(results):

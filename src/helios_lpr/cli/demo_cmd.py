@@ -12,7 +12,7 @@ from helios_lpr.cli.app import app, fail
 @app.command("demo")
 def demo_cmd(
     preset: str = typer.Option(
-        "demo", "--preset", help="tiny (about a minute) or demo (< 15 min on 2 CPU cores)."
+        "demo", "--preset", help="tiny (a few minutes) or demo (about 9 min on 2 quiet CPU cores)."
     ),
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Run folder (stages cached inside)."),
     methods: str = typer.Option(
@@ -27,8 +27,8 @@ def demo_cmd(
     """Simulate, compute overlaps, train HeLiOS-S and baselines, evaluate (Table I layout), report.
 
     Examples:\n
-      helios demo                                  # the default, about 15 minutes on 2 CPU cores\n
-      helios demo --preset tiny --out runs/tiny    # the whole path in about a minute\n
+      helios demo                                  # the default, about 9 minutes on 2 CPU cores\n
+      helios demo --preset tiny --out runs/tiny    # the whole path in a few minutes\n
       helios demo --methods helios-s,solid         # a subset of methods\n
       helios demo --methods all                    # every Table I method (reuses the cache)
     """

@@ -274,6 +274,8 @@ def write_report(
     methods = _as_methods(results)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in [*out.glob("map_*.png"), *out.glob("figure_*.png")]:  # of an earlier method set
+        stale.unlink()
     files: dict[str, Path] = {}
     metrics = {"methods": metrics_dict(methods), "extra": dict(extra or {})}
     if runtime:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 LOSS_TERMS = ("loss", "tsap", "ps_guided", "sn_guided")  # drawn when present in steps.csv
+SMOOTH_STEPS = 10  # running mean drawn over the raw per-step values (batches differ a lot)
 
 
 def _read_csv(path: Path) -> list[dict[str, str]]:
@@ -21,6 +22,14 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
 def _column(rows: Sequence[Mapping[str, str]], key: str) -> np.ndarray:
     values = [float(r[key]) if r.get(key) not in (None, "") else np.nan for r in rows]
     return np.asarray(values, dtype=np.float64)
+
+
+def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Mean of the last `window` values at each step (fewer at the start)."""
+    sums = np.cumsum(np.nan_to_num(values))
+    counts = np.minimum(np.arange(1, len(values) + 1), window)
+    shifted = np.concatenate([np.zeros(window), sums])[: len(values)]
+    return (sums - shifted) / counts
 
 
 def plot_training_curves(
@@ -50,7 +59,10 @@ def plot_training_curves(
             step = _column(steps, "step")
             for term in LOSS_TERMS if len(runs) == 1 else ("loss",):
                 if term in steps[0]:
-                    ax_loss.plot(step, _column(steps, term), lw=1.0, label=f"{prefix}{term}")
+                    values = _column(steps, term)
+                    line, = ax_loss.plot(step, values, lw=0.6, alpha=0.35)
+                    ax_loss.plot(step, _running_mean(values, SMOOTH_STEPS), lw=1.6,
+                                 color=line.get_color(), label=f"{prefix}{term}")
         val = [r for r in epochs if r.get("val_ar1") not in (None, "")]
         if val:
             # x = optimiser steps done at the end of each epoch, so both panels share an axis
@@ -60,7 +72,8 @@ def plot_training_curves(
         ax_val.axhline(value, ls="--", lw=1.0, color="grey")
         ax_val.annotate(name, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8,
                         va="bottom", color="dimgrey")
-    ax_loss.set(xlabel="optimiser step", ylabel="training loss", title="loss per step")
+    ax_loss.set(xlabel="optimiser step", ylabel="training loss",
+                title=f"loss per step (thick: mean of {SMOOTH_STEPS})")
     ax_val.set(xlabel="optimiser step (end of epoch)", ylabel="AR@1",
                title="validation AR@1 (overlap > 0.5)")
     for ax in (ax_loss, ax_val):
