@@ -172,15 +172,18 @@ def ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
         dist.destroy_process_group()
 
 
-def write_place(split, place: str, sessions: int, sensors: tuple[str, ...], rng) -> None:
+def write_place(split, place: str, sessions: int, sensors: tuple[str, ...], rng,
+                world_points: int = 2000, session_shift_m: float = 0.7,
+                frame_ns: int = 10**9) -> None:
     """Benchmark folders `split/<place><NN>-<sensor>`: scans of a landmark world along x (5 m
-    apart), in the sensor frame, 8192 points each."""
+    apart, session s shifted by s x session_shift_m, one scan per frame_ns), in the sensor frame,
+    8192 points each."""
     from helios_lpr.io import write_sequence
 
-    world = rng.uniform([-20, -30, 0], [80, 30, 10], (2000, 3))
+    world = rng.uniform([-20, -30, 0], [80, 30, 10], (world_points, 3))  # (P, 3) metres
     for s in range(1, sessions + 1):
         for sensor in sensors:
-            xs = np.arange(0.0, 60.0, 5.0) + 0.7 * s
+            xs = np.arange(0.0, 60.0, 5.0) + session_shift_m * s
             scans, poses = [], []
             for x in xs:
                 local = world - np.array([x, 0.0, 0.0])
@@ -192,6 +195,6 @@ def write_place(split, place: str, sessions: int, sensors: tuple[str, ...], rng)
                 pose = np.eye(4)
                 pose[0, 3] = x
                 poses.append(pose)
-            stamps = 1_700_000_000_000_000_000 + np.arange(len(xs), dtype=np.int64) * 10**9
+            stamps = 1_700_000_000_000_000_000 + np.arange(len(xs), dtype=np.int64) * frame_ns
             write_sequence(split / f"{place}{s:02d}-{sensor}", stamps, scans,
                            np.c_[xs, np.zeros_like(xs)], np.stack(poses))

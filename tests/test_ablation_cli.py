@@ -12,35 +12,20 @@ from typer.testing import CliRunner
 from _training_helpers import (
     TinyPointNet,
     one_thread,  # noqa: F401  (autouse fixture)
+    write_place,
 )
 from helios_lpr import demo
 from helios_lpr.cli import app
-from helios_lpr.io import write_sequence
 from helios_lpr.model import registry
 
 SENSORS = ("Aeva", "Ouster")  # the two database sensors; Narrow = Aeva, Wide = Ouster queries
 
 
 def _write_place(split_dir, place: str, rng: np.random.Generator) -> None:
-    """Two sessions of 12 scans, 5 m apart along x, in a world of random landmarks (8192 points)."""
-    world = rng.uniform([-20, -30, 0], [80, 30, 10], (1500, 3))  # (P, 3) metres
-    for session in (1, 2):
-        xs = np.arange(0.0, 60.0, 5.0) + 0.5 * session
-        for sensor in SENSORS:
-            scans, poses = [], []
-            for x in xs:
-                local = world - np.array([x, 0.0, 0.0])
-                near = local[np.linalg.norm(local[:, :2], axis=1) < 40.0]
-                if sensor == "Aeva":  # forward-looking, narrow
-                    near = near[near[:, 0] > np.abs(near[:, 1])]
-                pick = near[rng.integers(len(near), size=8192)]  # (8192, 3)
-                scans.append(np.c_[pick / 100.0, np.full(8192, 0.5)].astype(np.float32))
-                pose = np.eye(4)
-                pose[0, 3] = x
-                poses.append(pose)
-            stamps = 1_700_000_000_000_000_000 + np.arange(len(xs), dtype=np.int64) * 10**10
-            write_sequence(split_dir / f"{place}{session:02d}-{sensor}", stamps, scans,
-                           np.c_[xs, np.zeros_like(xs)], np.stack(poses))
+    """Two sessions of 12 scans, 5 m and 10 s apart along x (the intra pairs need the 90 s
+    warm-up and 30 s exclusion to leave a database)."""
+    write_place(split_dir, place, 2, SENSORS, rng, world_points=1500, session_shift_m=0.5,
+                frame_ns=10**10)
 
 
 @pytest.fixture
