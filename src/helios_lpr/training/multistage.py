@@ -72,6 +72,21 @@ def gather_embeddings(local: torch.Tensor) -> tuple[torch.Tensor, slice]:
     return full, slice(start, start + counts[rank])
 
 
+def embedding_gradient(
+    local: torch.Tensor, loss_fn: LossFn, masks: BatchMasks
+) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+    """Stage 2: the loss over the gathered (B, D) embeddings and its gradient w.r.t. this rank's
+    (b_local, D) rows -> (loss, terms, gradient). The gradient is scaled by the world size because
+    DDP divides the parameter gradients by it, while every rank holds the gradient of the same
+    global loss for its own share."""
+    full, mine = gather_embeddings(local)
+    full = full.detach().requires_grad_(True)
+    loss, terms = loss_fn(full, masks)
+    loss.backward()
+    world = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+    return loss, terms, full.grad[mine] * world
+
+
 def multistage_step(
     model: nn.Module,
     points: list[torch.Tensor],
@@ -99,12 +114,7 @@ def multistage_step(
                 stage1.append(model(points[chunk]).float())
     final_state = _rng_state(device)
     # Stage 2: loss on the full matrix, gradient w.r.t. the embeddings only.
-    full, mine = gather_embeddings(torch.cat(stage1))
-    full = full.detach().requires_grad_(True)
-    loss, terms = loss_fn(full, masks)
-    loss.backward()
-    world = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
-    grad = full.grad[mine] * world  # (b_local, D); DDP divides the parameter gradients by world
+    loss, terms, grad = embedding_gradient(torch.cat(stage1), loss_fn, masks)
     # Stage 3: re-forward with a graph and backpropagate the stored gradients.
     no_sync = getattr(model, "no_sync", contextlib.nullcontext)
     for k, (chunk, state) in enumerate(zip(slices, states, strict=True)):
@@ -130,10 +140,6 @@ def _single_pass_step(
     1-3 with one chunk."""
     with autocast():
         local = model(points).float()  # (b_local, D)
-    full, mine = gather_embeddings(local.detach())
-    full = full.requires_grad_(True)
-    loss, terms = loss_fn(full, masks)
-    loss.backward()
-    world = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
-    local.backward(full.grad[mine] * world)
+    loss, terms, grad = embedding_gradient(local.detach(), loss_fn, masks)
+    local.backward(grad)
     return loss.detach(), terms
