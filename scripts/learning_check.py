@@ -21,23 +21,6 @@ from pathlib import Path
 import torch
 
 
-def evaluate_split(split_root: Path, describer, retriever) -> object:
-    from helios_lpr.config import HeliosConfig
-    from helios_lpr.evaluation import evaluate
-    from helios_lpr.evaluation.descriptors import describe_location
-    from helios_lpr.evaluation.protocol import merge_results
-    from helios_lpr.io import list_places, load_location
-    from helios_lpr.overlap import load_overlap
-
-    results = []
-    for place in list_places(split_root):
-        location = load_location(split_root, place)
-        overlap = load_overlap(split_root / f"overlap_{place}.npz", location)
-        desc = describe_location(location, describer, progress=False)
-        results.append(evaluate(desc, overlap, location, HeliosConfig().eval, retriever=retriever))
-    return merge_results(results) if len(results) > 1 else results[0]
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, required=True, help="dataset with train/ val/ test/")
@@ -49,7 +32,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from helios_lpr.config import apply_overrides
-    from helios_lpr.demo import METHOD_LOSS, get_preset, training_config
+    from helios_lpr.demo import describe_and_evaluate, get_preset, training_config
     from helios_lpr.evaluation.descriptors import (
         handcrafted_describer,
         method_retriever,
@@ -67,15 +50,18 @@ def main() -> None:
     config = apply_overrides(
         training_config(get_preset("demo"), args.model, args.seed),
         [f"train.epochs={args.epochs}", "train.max_minutes=null", "train.milestones=[1000]",
-         f"train.batch_size={args.batch}", f"train.chunk_size={args.batch}",
-         "train.val_before=true", f"loss.kind={METHOD_LOSS[args.model]}"],
+         f"train.batch_size={args.batch}", f"train.chunk_size={args.batch}"],
     )
     run = args.out / "run"
-    start, cpu = time.perf_counter(), time.process_time()
-    if not (run / "done.json").exists():
+    done = run / "done.json"  # holds the training times, so a rerun reports the run's own
+    if not done.exists():
+        start, cpu = time.perf_counter(), time.process_time()
         train(config, args.data, run, resume=(run / "last.safetensors").exists(), progress=True)
-        (run / "done.json").write_text("{}")
-    train_s, train_cpu_s = time.perf_counter() - start, time.process_time() - cpu
+        done.write_text(json.dumps({"train_wall_s": time.perf_counter() - start,
+                                    "train_cpu_s": time.process_time() - cpu}))
+    times = json.loads(done.read_text())
+    train_s = times.get("train_wall_s", float("nan"))  # nan: a run finished by an older script
+    train_cpu_s = times.get("train_cpu_s", float("nan"))
 
     trained = load_model(run / "best.safetensors")
     torch.manual_seed(args.seed)  # the initial weights the run started from (as train() seeds)
@@ -87,16 +73,18 @@ def main() -> None:
         "scancontext": (handcrafted_describer(METHODS["scancontext"]),
                         method_retriever(METHODS["scancontext"])),
     }
-    results, summary = {}, {}
-    for name, (describer, retriever) in describers.items():
-        result = evaluate_split(args.data / "test", describer, retriever)
-        result.method = name
-        results[name] = result
-        summary[name] = {"test_mean_ar1": mean_ar1(result)}
-    for name in ("solid", f"{args.model} (untrained)"):
+    def evaluate_split(name: str, split: str) -> object:
         describer, retriever = describers[name]
-        summary[name]["val_mean_ar1"] = mean_ar1(evaluate_split(args.data / "val", describer,
-                                                               retriever))
+        cache = args.out / "descriptors" / split / name.replace(" ", "_")
+        cache.mkdir(parents=True, exist_ok=True)
+        return describe_and_evaluate(name, describer, retriever, args.data, cache, False, split)
+
+    results, summary = {}, {}
+    for name in describers:
+        results[name] = evaluate_split(name, "test")
+        summary[name] = {"test_mean_ar1": mean_ar1(results[name])}
+    for name in ("solid", f"{args.model} (untrained)"):
+        summary[name]["val_mean_ar1"] = mean_ar1(evaluate_split(name, "val"))
     epochs = _rows(run)
     summary["run"] = {"train_wall_s": round(train_s, 1), "train_cpu_s": round(train_cpu_s, 1),
                       "threads": torch.get_num_threads(), "epochs": epochs}

@@ -193,8 +193,8 @@ def ensure_trained(data_dir: Path, run_dir: Path, config: HeliosConfig, progress
 
 
 @functools.lru_cache(maxsize=4)
-def test_location(data_dir: Path) -> tuple[tuple[Any, Any], ...]:
-    """(location, overlap matrix) of every place of the test split, read once per data folder.
+def test_location(data_dir: Path, split: str = "test") -> tuple[tuple[Any, Any], ...]:
+    """(location, overlap matrix) of every place of a split (default test), read once per folder.
 
     Every method's evaluation and runtime measurement needs them; caching keeps the overlap files
     from being re-read for each one.
@@ -202,10 +202,10 @@ def test_location(data_dir: Path) -> tuple[tuple[Any, Any], ...]:
     from helios_lpr.io import list_places, load_location
     from helios_lpr.overlap import load_overlap
 
-    root = data_dir / "test"
+    root = data_dir / split
     places = list_places(root)
     if not places:
-        raise ValueError(f"{root}: the test split has no place")
+        raise ValueError(f"{root}: the {split} split has no place")
     out = []
     for place in places:
         location = load_location(root, place)
@@ -214,9 +214,10 @@ def test_location(data_dir: Path) -> tuple[tuple[Any, Any], ...]:
 
 
 def describe_and_evaluate(
-    method: str, describer, retriever, data_dir: Path, cache: Path, progress: bool
+    method: str, describer, retriever, data_dir: Path, cache: Path, progress: bool,
+    split: str = "test",
 ) -> Any:
-    """Descriptors of the test place(s) (cached as .npz) and their evaluation."""
+    """Descriptors of the split's place(s) (cached as .npz in `cache`) and their evaluation."""
     from helios_lpr.evaluation import evaluate
     from helios_lpr.evaluation.descriptors import (
         describe_location,
@@ -226,7 +227,7 @@ def describe_and_evaluate(
     from helios_lpr.evaluation.protocol import merge_results
 
     results = []
-    for location, overlap in test_location(data_dir):
+    for location, overlap in test_location(data_dir, split):
         path = cache / f"descriptors_{location.place}.npz"
         if path.exists():
             desc = load_descriptors(path)
