@@ -9,6 +9,13 @@ and OUT/summary.json.
 Example (the demo preset's data, as written by `helios demo`):
 
     python scripts/learning_check.py --data runs/demo/data --out runs/learning_check --epochs 3
+
+One test place is small (the demo's Town: 552 scans, 4 cells), so `--extra-test DIR` (repeatable)
+also evaluates every method on DIR/test, e.g. the demo's Town in worlds of held-out seeds:
+
+    helios simulate --preset demo --seed 1 --places Town --out runs/demo_seed1
+    helios overlap runs/demo_seed1/test Town
+    python scripts/learning_check.py ... --extra-test runs/demo_seed1
 """
 
 from __future__ import annotations
@@ -29,6 +36,8 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--extra-test", type=Path, action="append", default=[],
+                        help="another dataset whose test split is also evaluated (repeatable)")
     args = parser.parse_args()
 
     from helios_lpr.config import apply_overrides
@@ -73,11 +82,12 @@ def main() -> None:
         "scancontext": (handcrafted_describer(METHODS["scancontext"]),
                         method_retriever(METHODS["scancontext"])),
     }
-    def evaluate_split(name: str, split: str) -> object:
+    def evaluate_split(name: str, split: str, data: Path = args.data) -> object:
         describer, retriever = describers[name]
-        cache = args.out / "descriptors" / split / name.replace(" ", "_")
+        world = "" if data == args.data else f"{data.name}_"
+        cache = args.out / "descriptors" / f"{world}{split}" / name.replace(" ", "_")
         cache.mkdir(parents=True, exist_ok=True)
-        return describe_and_evaluate(name, describer, retriever, args.data, cache, False, split)
+        return describe_and_evaluate(name, describer, retriever, data, cache, False, split)
 
     results, summary = {}, {}
     for name in describers:
@@ -85,6 +95,14 @@ def main() -> None:
         summary[name] = {"test_mean_ar1": mean_ar1(results[name])}
     for name in ("solid", f"{args.model} (untrained)"):
         summary[name]["val_mean_ar1"] = mean_ar1(evaluate_split(name, "val"))
+    for data in args.extra_test:
+        for name in describers:
+            result = evaluate_split(name, "test", data)
+            summary[name][f"{data.name}_test_mean_ar1"] = mean_ar1(result)
+    if args.extra_test:
+        for name in describers:
+            worlds = [v for k, v in summary[name].items() if k.endswith("test_mean_ar1")]
+            summary[name]["all_worlds_test_mean_ar1"] = float(sum(worlds) / len(worlds))
     epochs = _rows(run)
     summary["run"] = {"train_wall_s": round(train_s, 1), "train_cpu_s": round(train_cpu_s, 1),
                       "threads": torch.get_num_threads(), "epochs": epochs}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 from helios_lpr.model.sparse import SparseTensor, coords_to_keys, keys_to_coords
@@ -11,14 +13,18 @@ QUANTIZATION_STEP = 0.01
 
 
 def quantize(
-    points: list[torch.Tensor], step: float = QUANTIZATION_STEP, device: torch.device | None = None
+    points: list[torch.Tensor],
+    step: float | tuple[float, float, float] = QUANTIZATION_STEP,
+    device: torch.device | None = None,
+    coordinates: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> SparseTensor:
     """(B,) list of (N_i, >=3) float clouds in /100 units -> stride-1 SparseTensor with feature 1.
 
-    Voxel = floor(xyz / step); duplicate voxels of a scan are merged. All-zero points are dropped
-    first: augmentation "removes" points by zeroing them, which would otherwise occupy the origin
-    voxel (NETWORK.md bug 7). Rows come out sorted by (batch, x, y, z), so the result does not
-    depend on the point order or on the other scans of the batch.
+    Voxel = floor(c / step) with c = coordinates(xyz) ((N, 3) -> (N, 3); default xyz itself, CASSPR
+    passes (r, azimuth, elevation)) and one step or one per axis; duplicate voxels of a scan merge.
+    All-zero points are dropped first: augmentation "removes" points by zeroing them, which would
+    otherwise occupy the origin voxel (NETWORK.md bug 7). Rows come out sorted by (batch, x, y, z),
+    so the result does not depend on the point order or on the other scans of the batch.
     """
     if len(points) == 0:
         raise ValueError("quantize needs at least one scan")
@@ -34,7 +40,9 @@ def quantize(
         xyz = xyz[(xyz != 0).any(dim=1)]
         if xyz.shape[0] == 0:
             raise ValueError(f"scan {b}: no non-zero points to describe")
-        voxel = torch.floor(xyz / step).to(torch.int64)  # (N, 3)
+        grid = xyz if coordinates is None else coordinates(xyz)
+        scale = step if isinstance(step, float) else torch.tensor(step, device=xyz.device)
+        voxel = torch.floor(grid / scale).to(torch.int64)  # (N, 3)
         batch = torch.full((voxel.shape[0], 1), b, dtype=torch.int64, device=voxel.device)
         keys.append(coords_to_keys(torch.cat([batch, voxel], dim=1)))
     unique_keys = torch.unique(torch.cat(keys), sorted=True)

@@ -32,35 +32,21 @@ from torch import nn
 from helios_lpr.model.aggregation import GeM
 from helios_lpr.model.backbone import MinkFPN
 from helios_lpr.model.baselines.pointnetvlad import TNet, apply_per_scan, pack_points, shared_mlp
+from helios_lpr.model.quantize import quantize
 from helios_lpr.model.sparse import (
     SparseTensor,
-    coords_to_keys,
-    keys_to_coords,
     submanifold_map,
 )
 
 SPHERICAL_STEPS = (0.025, 2.0, 1.875)  # r in /100 units (2.5 m), azimuth deg, elevation deg
 
 
-def spherical_quantize(
-    points: list[torch.Tensor], steps: tuple[float, float, float], device: torch.device
-) -> SparseTensor:
-    """(B,) clouds in /100 units -> stride-1 voxels on the (r, azimuth, elevation) grid."""
-    keys = []
-    for b, cloud in enumerate(points):
-        xyz = cloud[:, :3].to(device=device, dtype=torch.float32)
-        xyz = xyz[(xyz != 0).any(dim=1)]
-        if len(xyz) == 0:
-            raise ValueError(f"CASSPR: scan {b} has no non-zero points")
-        r = xyz.norm(dim=1)
-        azimuth = torch.rad2deg(torch.atan2(xyz[:, 1], xyz[:, 0]))
-        elevation = torch.rad2deg(torch.atan2(xyz[:, 2], xyz[:, :2].norm(dim=1)))
-        sph = torch.stack([r, azimuth, elevation], dim=1) / torch.tensor(steps, device=device)
-        voxel = torch.floor(sph).to(torch.int64)  # (N, 3)
-        batch = torch.full((len(voxel), 1), b, dtype=torch.int64, device=device)
-        keys.append(coords_to_keys(torch.cat([batch, voxel], dim=1)))
-    coords = keys_to_coords(torch.unique(torch.cat(keys), sorted=True))
-    return SparseTensor(coords, torch.ones(len(coords), 1, device=device), 1, len(points))
+def spherical_coordinates(xyz: torch.Tensor) -> torch.Tensor:
+    """(N, 3) xyz -> (N, 3) (r, azimuth deg, elevation deg), the grid CASSPR quantises."""
+    r = xyz.norm(dim=1)
+    azimuth = torch.rad2deg(torch.atan2(xyz[:, 1], xyz[:, 0]))
+    elevation = torch.rad2deg(torch.atan2(xyz[:, 2], xyz[:, :2].norm(dim=1)))
+    return torch.stack([r, azimuth, elevation], dim=1)
 
 
 def position_mlp(c_in: int, c_out: int) -> nn.Sequential:
@@ -217,7 +203,7 @@ class CASSPR(nn.Module):
         xyz, _ = pack_points(points, "CASSPR")
         xyz = xyz.to(device)
         counts = [len(p) for p in points]
-        x = self.fpn.stem(spherical_quantize(points, self.steps, device))
+        x = self.fpn.stem(quantize(points, self.steps, device, spherical_coordinates))
         x = self.cross_attention(x, xyz, self.point_branch(xyz, counts), counts)
         x = self.self_attention[0](x)
         levels = []

@@ -30,6 +30,7 @@ from torch import nn
 
 from helios_lpr.model.baselines.logg3d import find_rows
 from helios_lpr.model.baselines.netvlad import NetVLAD
+from helios_lpr.model.quantize import quantize
 from helios_lpr.model.sparse import (
     SparseBatchNorm,
     SparseConv,
@@ -40,28 +41,10 @@ from helios_lpr.model.sparse import (
     coords_to_keys,
     cube_offsets,
     down_map,
-    keys_to_coords,
 )
 
 QUANTIZATION_STEPS = (0.01, 0.12, 0.2)  # /100 units: 1 m, 12 m, 20 m
 NUM_CENTERS = (256, 128, 128, 64, 32, 32)
-
-
-def cartesian_quantize(
-    points: list[torch.Tensor], step: float, device: torch.device
-) -> SparseTensor:
-    """(B,) clouds in /100 units -> stride-1 voxels floor(xyz / step) with feature 1."""
-    keys = []
-    for b, cloud in enumerate(points):
-        xyz = cloud[:, :3].to(device=device, dtype=torch.float32)
-        xyz = xyz[(xyz != 0).any(dim=1)]
-        if len(xyz) == 0:
-            raise ValueError(f"CrossLoc3D: scan {b} has no non-zero points")
-        voxel = torch.floor(xyz / step).to(torch.int64)
-        batch = torch.full((len(voxel), 1), b, dtype=torch.int64, device=device)
-        keys.append(coords_to_keys(torch.cat([batch, voxel], dim=1)))
-    coords = keys_to_coords(torch.unique(torch.cat(keys), sorted=True))
-    return SparseTensor(coords, torch.ones(len(coords), 1, device=device), 1, len(points))
 
 
 class StridedConv3(nn.Module):
@@ -261,7 +244,7 @@ class CrossLoc3D(nn.Module):
         device = next(self.parameters()).device
         scales = []
         for step, encoder in reversed(list(zip(self.steps, self.encoders, strict=True))):
-            x = encoder(cartesian_quantize(points, step, device))  # coarse first
+            x = encoder(quantize(points, step, device))  # coarse first
             scales.append((x.feats, x.batch_index))
         feats = self.fuse(self.transformer(scales, len(points)))  # (sum N_s, feature_dim)
         batch = torch.cat([b for _, b in scales])
