@@ -34,6 +34,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--model", default="helios-s")
     parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument(
+        "--constant-lr",
+        action="store_true",
+        help="keep Adam at 1e-3 (default: the paper's 80-epoch LR steps scaled to --epochs)",
+    )
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--extra-test", type=Path, action="append", default=[],
@@ -56,9 +61,11 @@ def main() -> None:
     from helios_lpr.training.validation import mean_ar1
 
     args.out.mkdir(parents=True, exist_ok=True)
+    milestones = [1000] if args.constant_lr else scaled_milestones(args.epochs)
     config = apply_overrides(
         training_config(get_preset("demo"), args.model, args.seed),
-        [f"train.epochs={args.epochs}", "train.max_minutes=null", "train.milestones=[1000]",
+        [f"train.epochs={args.epochs}", "train.max_minutes=null",
+         f"train.milestones={milestones}",
          f"train.batch_size={args.batch}", f"train.chunk_size={args.batch}"],
     )
     run = args.out / "run"
@@ -116,6 +123,15 @@ def main() -> None:
     print(json.dumps({k: v for k, v in summary.items() if k != "run"}, indent=1))
     curves = args.out / "curves.png"
     print(f"training: {train_s:.0f} s wall, {train_cpu_s:.0f} s CPU; curves: {curves}")
+
+
+def scaled_milestones(epochs: int) -> list[int]:
+    """The paper's LR steps (x0.1 after epochs 40 and 70 of 80) at the same fractions of the run.
+
+    Batch 32 is 64x noisier than the paper's 2048: at a constant 1e-3 the training loss stops
+    falling after about 4 epochs of the demo data and rises again (docs/RESULTS.md 2).
+    """
+    return sorted({max(1, round(epochs * 40 / 80)), max(1, round(epochs * 70 / 80))})
 
 
 def _rows(run: Path) -> list[dict]:

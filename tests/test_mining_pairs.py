@@ -110,6 +110,19 @@ def test_pair_index_file_round_trip(split, tmp_path):
         assert str(f["format"]) == "helios-pairs-v1" and f["timestamps_ns"].dtype == np.int64
 
 
+def test_split_of_symlinked_folders_mines_like_the_original(split, tmp_path):
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    for entry in split.iterdir():
+        if entry.name != "linked":
+            (linked / entry.name).symlink_to(entry)
+    original, composed = mine_overlap(split), mine_overlap(linked)
+    assert composed.scan_paths == original.scan_paths
+    np.testing.assert_array_equal(
+        composed.overlap_block(np.arange(7)), original.overlap_block(np.arange(7))
+    )
+
+
 def test_distance_classes_and_their_overlap_encoding(split):
     index = mine_distance(split, d_pos_m=10.0, d_neg_m=50.0)
     t = 2  # Town01-Aeva (0, 0); others (5, 0), (30, 0), Ouster (0, 8), (80, 0)

@@ -31,6 +31,7 @@ File format (``PairIndex.save``; ``np.load(allow_pickle=False)``), ``helios-pair
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -368,7 +369,8 @@ def _build(
 
 
 def _relative(path: Path, root: Path) -> str:
+    # Absolute but not resolved: a split may be assembled from symlinked sequence folders.
     try:
-        return Path(path).resolve().relative_to(root.resolve()).as_posix()
+        return Path(os.path.abspath(path)).relative_to(os.path.abspath(root)).as_posix()
     except ValueError as exc:
         raise ValueError(f"{path}: scan is not under the split root {root}") from exc
