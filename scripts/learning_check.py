@@ -44,6 +44,9 @@ def main() -> None:
     parser.add_argument("--extra-test", type=Path, action="append", default=[],
                         help="another dataset whose test split is also evaluated (repeatable)")
     args = parser.parse_args()
+    names = [d.name for d in args.extra_test]
+    if len(set(names)) < len(names):  # the descriptor caches are keyed by the folder name
+        parser.error(f"--extra-test folders need distinct names, got {names}")
 
     from helios_lpr.config import apply_overrides
     from helios_lpr.demo import describe_and_evaluate, get_preset, training_config
@@ -102,14 +105,14 @@ def main() -> None:
         summary[name] = {"test_mean_ar1": mean_ar1(results[name])}
     for name in ("solid", f"{args.model} (untrained)"):
         summary[name]["val_mean_ar1"] = mean_ar1(evaluate_split(name, "val"))
+    worlds = {name: [summary[name]["test_mean_ar1"]] for name in describers}
     for data in args.extra_test:
         for name in describers:
-            result = evaluate_split(name, "test", data)
-            summary[name][f"{data.name}_test_mean_ar1"] = mean_ar1(result)
+            worlds[name].append(mean_ar1(evaluate_split(name, "test", data)))
+            summary[name][f"{data.name}_test_mean_ar1"] = worlds[name][-1]
     if args.extra_test:
         for name in describers:
-            worlds = [v for k, v in summary[name].items() if k.endswith("test_mean_ar1")]
-            summary[name]["all_worlds_test_mean_ar1"] = float(sum(worlds) / len(worlds))
+            summary[name]["all_worlds_test_mean_ar1"] = sum(worlds[name]) / len(worlds[name])
     epochs = _rows(run)
     summary["run"] = {"train_wall_s": round(train_s, 1), "train_cpu_s": round(train_cpu_s, 1),
                       "threads": torch.get_num_threads(), "epochs": epochs}
