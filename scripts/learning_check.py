@@ -41,6 +41,9 @@ def main() -> None:
     )
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override after the check's own, e.g. "
+                        "'model.overrides={\"attention\": \"none\"}' (repeatable)")
     parser.add_argument("--extra-test", type=Path, action="append", default=[],
                         help="another dataset whose test split is also evaluated (repeatable)")
     args = parser.parse_args()
@@ -69,7 +72,7 @@ def main() -> None:
         training_config(get_preset("demo"), args.model, args.seed),
         [f"train.epochs={args.epochs}", "train.max_minutes=null",
          f"train.milestones={milestones}",
-         f"train.batch_size={args.batch}", f"train.chunk_size={args.batch}"],
+         f"train.batch_size={args.batch}", f"train.chunk_size={args.batch}", *args.set],
     )
     run = args.out / "run"
     done = run / "done.json"  # holds the training times, so a rerun reports the run's own
@@ -84,7 +87,7 @@ def main() -> None:
 
     trained = load_model(run / "best.safetensors")
     torch.manual_seed(args.seed)  # the initial weights the run started from (as train() seeds)
-    untrained = build_model(args.model)
+    untrained = build_model(config.model.name, **config.model.overrides)
     describers = {
         f"{args.model} (trained)": (model_describer(trained), None),
         f"{args.model} (untrained)": (model_describer(untrained), None),
@@ -115,7 +118,7 @@ def main() -> None:
             summary[name]["all_worlds_test_mean_ar1"] = sum(worlds[name]) / len(worlds[name])
     epochs = _rows(run)
     summary["run"] = {"train_wall_s": round(train_s, 1), "train_cpu_s": round(train_cpu_s, 1),
-                      "threads": torch.get_num_threads(), "epochs": epochs}
+                      "threads": torch.get_num_threads(), "overrides": args.set, "epochs": epochs}
     plot_training_curves({args.model: run}, args.out / "curves.png",
                          {"SOLID (val)": summary["solid"]["val_mean_ar1"]})
     (args.out / "table.md").write_text(table_markdown(results) + "\n\nmean AR@1 over the cells: "

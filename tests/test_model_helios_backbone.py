@@ -142,3 +142,18 @@ def test_eca_block_rejects_window_attention():
         MinkFPN(block="eca", attention="local")
     with pytest.raises(ValueError, match="unknown attention mode"):
         MinkFPN(attention="global")
+
+
+def test_attention_residual_adds_the_attention_output_where_the_default_replaces_it():
+    from helios_lpr.model.backbone import SparseAttention
+
+    coords = torch.tensor([[0, 0, 0, 0], [0, 2, 0, 0]])
+    x = SparseTensor(coords, torch.tensor([[1.0, 2.0], [3.0, 4.0]]), 2, 1)
+    attention = ScaledIdentityAttention(2, 0)
+    with torch.no_grad():
+        attention.scale.fill_(3.0)
+    assert torch.equal(SparseAttention(attention).forward(x).feats, 3 * x.feats)
+    assert torch.equal(SparseAttention(attention, residual=True).forward(x).feats, 4 * x.feats)
+    fpn = MinkFPN(attention_factory=ScaledIdentityAttention, attention_residual=True)
+    wrappers = [m for m in fpn.modules() if isinstance(m, SparseAttention)]
+    assert len(wrappers) == 6 and all(m.residual for m in wrappers)  # 4 blocks + 2 laterals

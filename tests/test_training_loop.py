@@ -177,3 +177,28 @@ def test_training_curves_png_is_drawn_from_the_run_logs(tmp_path):
     assert out.stat().st_size > 5000 and out.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(ValueError, match="not a training run"):
         plot_training_curves(tmp_path / "missing", tmp_path / "d.png")
+
+
+def test_attention_lr_scale_gives_the_window_attention_its_own_learning_rate():
+    from helios_lpr.model import build_model
+    from helios_lpr.model.attention import LocalSphericalAttention
+    from helios_lpr.training.loop import build_optimizer
+
+    torch.manual_seed(0)
+    model = build_model("helios-s")
+    attention = {
+        id(p)
+        for m in model.modules()
+        if isinstance(m, LocalSphericalAttention)
+        for p in m.parameters()
+    }
+    plain, _ = build_optimizer(model, HeliosConfig())
+    assert [g["lr"] for g in plain.param_groups] == [1e-3]
+    cfg = apply_overrides(HeliosConfig(), ["train.attention_lr_scale=0.1", "train.milestones=[1]"])
+    scaled, scheduler = build_optimizer(model, cfg)
+    rest, mixed = scaled.param_groups
+    assert rest["lr"] == 1e-3 and mixed["lr"] == pytest.approx(1e-4)
+    assert {id(p) for p in mixed["params"]} == attention and attention
+    assert len(rest["params"]) + len(mixed["params"]) == len(list(model.parameters()))
+    scheduler.step()  # the LR steps scale both groups
+    assert rest["lr"] == pytest.approx(1e-4) and mixed["lr"] == pytest.approx(1e-5)

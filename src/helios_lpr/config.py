@@ -98,6 +98,8 @@ class LossConfig(Section):
 class TrainConfig(Section):
     epochs: int = 80
     lr: float = 1e-3
+    # LR multiplier of the window-attention parameters (SphereFormer trains them at 0.1x)
+    attention_lr_scale: float = Field(1.0, gt=0)
     weight_decay: float = 1e-4
     milestones: list[int] = Field(default_factory=lambda: [40, 70])
     gamma: float = 0.1

@@ -8,7 +8,8 @@ conv of that level's block output. Output: 256 channels at stride 4.
 Block kinds:
 - ``"sphereformer"`` (HeLiOS): conv3-BN-ReLU-conv3-BN, then the local spherical attention whose
   output *replaces* the features, + shortcut, ReLU; the laterals go through attention as well (6
-  places).
+  places). ``attention_residual=True`` adds the attention output to its input instead (an option,
+  not the paper's network).
 - ``"eca"`` (MinkLoc3Dv2): the same block with ECA channel attention in place of the window
   attention, and plain laterals.
 
@@ -74,14 +75,20 @@ def level_of_stride(stride: int) -> int:
 
 
 class SparseAttention(nn.Module):
-    """Wraps an (N, C)-returning attention module so it maps SparseTensor -> SparseTensor."""
+    """Wraps an (N, C)-returning attention module so it maps SparseTensor -> SparseTensor.
 
-    def __init__(self, attention: nn.Module) -> None:
+    residual=False: the attention output replaces the features (the authors' code);
+    residual=True: it is added to them, x + attention(x) (a transformer-style option).
+    """
+
+    def __init__(self, attention: nn.Module, residual: bool = False) -> None:
         super().__init__()
         self.attention = attention
+        self.residual = residual
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        return x.replace_feats(self.attention(x))
+        out = self.attention(x)
+        return x.replace_feats(x.feats + out if self.residual else out)
 
 
 class ResidualBlock(nn.Module):
@@ -125,6 +132,7 @@ class MinkFPN(nn.Module):
         attention: str = "local+expansion",
         attention_factory: AttentionFactory | None = None,
         attention_kwargs: dict[str, Any] | None = None,
+        attention_residual: bool = False,
     ) -> None:
         super().__init__()
         if block not in BLOCKS:
@@ -142,6 +150,7 @@ class MinkFPN(nn.Module):
         if attention_factory is None and block == "sphereformer":
             attention_factory = window_attention_factory(attention, **(attention_kwargs or {}))
         self.block, self.attention_mode = block, attention
+        self.attention_residual = attention_residual
         self.planes, self.num_top_down = tuple(planes), num_top_down
         self.out_channels = out_channels
 
@@ -158,7 +167,11 @@ class MinkFPN(nn.Module):
             stage = []
             for _ in range(count):
                 stage.append(
-                    ResidualBlock(width, plane, self._mixer(block, plane, level, attention_factory))
+                    ResidualBlock(
+                        width,
+                        plane,
+                        self._mixer(block, plane, level, attention_factory, attention_residual),
+                    )
                 )
                 width = plane
             self.blocks.append(nn.Sequential(*stage))
@@ -171,16 +184,17 @@ class MinkFPN(nn.Module):
             self.up.append(SparseConvTranspose(out_channels, out_channels))
             lateral: list[nn.Module] = [SparseConv(planes[source], out_channels, 1)]
             if attention_factory is not None:
-                lateral.append(SparseAttention(attention_factory(out_channels, source)))
+                attention_module = attention_factory(out_channels, source)
+                lateral.append(SparseAttention(attention_module, attention_residual))
             self.laterals.append(nn.Sequential(*lateral))
 
     @staticmethod
     def _mixer(
-        block: str, channels: int, level: int, factory: AttentionFactory | None
+        block: str, channels: int, level: int, factory: AttentionFactory | None, residual: bool
     ) -> nn.Module | None:
         if block == "eca":
             return SparseECA(channels)
-        return None if factory is None else SparseAttention(factory(channels, level))
+        return None if factory is None else SparseAttention(factory(channels, level), residual)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         if x.stride != 1:

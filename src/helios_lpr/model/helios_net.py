@@ -72,6 +72,7 @@ def build_helios(
     conv0_kernel_size: int = 5,
     quantization_step: float = QUANTIZATION_STEP,
     attention_kwargs: dict[str, Any] | None = None,
+    attention_residual: bool = False,
     aggregation_kwargs: dict[str, Any] | None = None,
 ) -> HeliosNet:
     """HeLiOS with SALAD (m = num_clusters, l = cluster_dim, e = token_dim) -> m l + e dims."""
@@ -84,6 +85,7 @@ def build_helios(
         block=block,
         attention=attention,
         attention_kwargs=attention_kwargs,
+        attention_residual=attention_residual,
     )
     aggregator = build_salad(
         feature_size, num_clusters, cluster_dim, token_dim, **(aggregation_kwargs or {})

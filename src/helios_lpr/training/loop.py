@@ -80,9 +80,30 @@ def step_seed(*keys: int) -> int:
     return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
 
 
+def parameter_groups(model: nn.Module, lr: float, attention_lr_scale: float) -> list[dict]:
+    """One group, or two when the window-attention parameters get their own LR scale."""
+    if attention_lr_scale == 1.0:
+        return [{"params": list(model.parameters()), "lr": lr}]
+    from helios_lpr.model.attention import LocalSphericalAttention
+
+    attention = {
+        id(p)
+        for module in model.modules()
+        if isinstance(module, LocalSphericalAttention)
+        for p in module.parameters()
+    }
+    rest = [p for p in model.parameters() if id(p) not in attention]
+    mixed = [p for p in model.parameters() if id(p) in attention]
+    groups = [{"params": rest, "lr": lr}]
+    if mixed:
+        groups.append({"params": mixed, "lr": lr * attention_lr_scale})
+    return groups
+
+
 def build_optimizer(model: nn.Module, config: HeliosConfig) -> tuple[Any, Any]:
     cfg = config.train
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    groups = parameter_groups(model, cfg.lr, cfg.attention_lr_scale)
+    optimizer = torch.optim.Adam(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, cfg.milestones, gamma=cfg.gamma)
     return optimizer, scheduler
 
