@@ -46,6 +46,20 @@ def test_a_run_folder_trained_with_another_budget_is_refused_not_reused(tmp_path
                        progress=False)
 
 
+def test_data_from_an_older_simulator_is_refused_not_reused(tmp_path):
+    import json
+
+    from helios_lpr.demo import ensure_dataset
+
+    data = tmp_path / "data"
+    data.mkdir()
+    preset = get_preset("tiny")
+    meta = {"preset": preset.sim_preset, "seed": 0, "places_written": None, "spec": {}}
+    (data / "dataset.json").write_text(json.dumps(meta))  # version 1 wrote no version key
+    with pytest.raises(ValueError, match="simulator version 1"):
+        ensure_dataset(data, preset, seed=0, progress=False)
+
+
 def test_sim_to_real_pairs_real_avia_with_aeva(real_file):
     import torch
 

@@ -28,6 +28,7 @@ def test_every_place_kind_has_city_contents(kind):
     # the 3 m sidewalk)
     vertices = np.concatenate([b.vertices for b in world.buildings + world.spare_buildings])
     assert world.roads.clearance(vertices[:, :2]).min() > 2.5
+    assert world.roads.clearance(world.trees[:, :2]).min() > 0.0  # trees stand off the lanes
     if kind == "bridge":
         assert Material.WATER in materials and any(e.bridge for e in world.roads.edges)
     # every node is reachable (routes can go anywhere)
@@ -38,6 +39,20 @@ def test_every_place_kind_has_city_contents(kind):
                 seen.add(other)
                 todo.append(other)
     assert len(seen) == len(world.roads.nodes_m)
+
+
+@pytest.mark.parametrize("seed", [1, 4])
+def test_bridge_side_streets_are_a_block_apart_so_no_kerb_tree_stands_on_a_lane(seed):
+    # These two seeds used to draw side streets 3-7 m apart (overlapping carriageways), and a
+    # route then drove through a kerb tree of the other street: a frame inside a trunk, no points.
+    from helios_lpr.simulation.world import MIN_STREET_GAP_M
+
+    world = build_world("bridge", np.random.default_rng([seed, 99]), size_m=260.0)
+    river_side = world.roads.nodes_m[:, 1] > world.river_y_m[1]
+    bank_y = world.roads.nodes_m[river_side, 1].min()
+    street_x = np.sort(world.roads.nodes_m[np.isclose(world.roads.nodes_m[:, 1], bank_y), 0])
+    assert np.diff(street_x).min() >= MIN_STREET_GAP_M
+    assert world.roads.clearance(world.trees[:, :2]).min() > 0.0
 
 
 def test_same_seed_same_world_and_new_seed_new_world():

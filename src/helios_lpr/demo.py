@@ -133,10 +133,17 @@ def training_config(preset: DemoPreset, method: str, seed: int = 0) -> HeliosCon
 def ensure_dataset(data_dir: Path, preset: DemoPreset, seed: int, progress: bool) -> Path:
     """Simulate the dataset unless ``data_dir/dataset.json`` holds the same preset+seed."""
     from helios_lpr.simulation import simulate
+    from helios_lpr.simulation.dataset import SIMULATOR_VERSION
 
     manifest = data_dir / "dataset.json"
     if manifest.exists():
         meta = json.loads(manifest.read_text())
+        version = meta.get("simulator_version", 1)  # version 1 did not write the key
+        if version != SIMULATOR_VERSION:
+            raise ValueError(
+                f"{data_dir} was simulated by simulator version {version}, this is version "
+                f"{SIMULATOR_VERSION} (its scans differ): delete {data_dir} or choose another --out"
+            )
         written = meta.get("places_written")  # a `simulate --places` subset lists fewer places
         complete = written is None or len(written) == len(meta.get("spec", {}).get("places", []))
         if meta.get("preset") == preset.sim_preset and meta.get("seed") == seed and complete:

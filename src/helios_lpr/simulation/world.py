@@ -23,6 +23,7 @@ CURB_HEIGHT_M = 0.15
 GROUND_CELL_M = 2.0
 SKIRT_M = 400.0  # flat ground beyond the populated area, so low beams always find ground
 RIVER_DEPTH_M = 3.0
+MIN_STREET_GAP_M = 30.0  # parallel side streets of the bridge place: one block apart at least
 
 
 @dataclass
@@ -155,9 +156,18 @@ def bridge_layout(rng: np.random.Generator, size_m: float) -> tuple[RoadNetwork,
     half = size_m / 2
     river_half = rng.uniform(18.0, 28.0)
     bank = river_half + 12.0
-    xs = np.sort(rng.uniform(-half * 0.9, half * 0.9, 4))
-    bridge_x = [xs[1], xs[2]] if size_m > 250 else [0.5 * (xs[1] + xs[2])]
-    north_x = np.unique(np.concatenate([[-half, half], bridge_x, [xs[0], xs[3]]]))
+    min_gap_m = min(MIN_STREET_GAP_M, size_m / 8)  # tiny test places still find room
+    for _ in range(1000):
+        xs = np.sort(rng.uniform(-half * 0.9, half * 0.9, 4))
+        bridge_x = [xs[1], xs[2]] if size_m > 250 else [0.5 * (xs[1] + xs[2])]
+        north_x = np.unique(np.concatenate([[-half, half], bridge_x, [xs[0], xs[3]]]))
+        # Redraw streets closer than a block: their carriageways would overlap, and one street's
+        # kerb trees would stand on the other's lane (a sensor inside a trunk sees nothing).
+        # A draw that is far enough apart is kept as it is, so such worlds do not change.
+        if np.diff(north_x).min() >= min_gap_m:
+            break
+    else:
+        raise ValueError(f"bridge place of {size_m} m: no room for its streets")
     nodes = (
         [(x, bank) for x in north_x]
         + [(x, -bank) for x in bridge_x]
