@@ -11,6 +11,16 @@ from helios_lpr.simulation.raycast import Scene, cast
 from helios_lpr.simulation.session import make_route, session_path
 
 
+def _low_furniture_clearance_m(world) -> float:
+    """Distance from the lanes to the nearest pole, sign, wall or fence below the lamp arms."""
+    furniture = np.isin(
+        world.static.material, [Material.POLE, Material.SIGN, Material.WALL, Material.FENCE]
+    )
+    corners = world.static.triangles()[furniture].reshape(-1, 3)
+    low = corners[:, 2] - world.terrain.height(corners[:, 0], corners[:, 1]) < 2.5
+    return float(world.roads.clearance(corners[low, :2]).min())
+
+
 @pytest.fixture(scope="module")
 def town():
     return build_world("town", np.random.default_rng(5), size_m=140.0)
@@ -29,6 +39,7 @@ def test_every_place_kind_has_city_contents(kind):
     vertices = np.concatenate([b.vertices for b in world.buildings + world.spare_buildings])
     assert world.roads.clearance(vertices[:, :2]).min() > 2.5
     assert world.roads.clearance(world.trees[:, :2]).min() > 0.0  # trees stand off the lanes
+    assert _low_furniture_clearance_m(world) > 0.0
     if kind == "bridge":
         assert Material.WATER in materials and any(e.bridge for e in world.roads.edges)
     # every node is reachable (routes can go anywhere)
@@ -42,7 +53,7 @@ def test_every_place_kind_has_city_contents(kind):
 
 
 @pytest.mark.parametrize("seed", [1, 4])
-def test_bridge_side_streets_are_a_block_apart_so_no_kerb_tree_stands_on_a_lane(seed):
+def test_bridge_places_keep_trees_and_walls_off_the_lanes(seed):
     # These two seeds used to draw side streets 3-7 m apart (overlapping carriageways), and a
     # route then drove through a kerb tree of the other street: a frame inside a trunk, no points.
     from helios_lpr.simulation.world import MIN_STREET_GAP_M
@@ -53,6 +64,7 @@ def test_bridge_side_streets_are_a_block_apart_so_no_kerb_tree_stands_on_a_lane(
     street_x = np.sort(world.roads.nodes_m[np.isclose(world.roads.nodes_m[:, 1], bank_y), 0])
     assert np.diff(street_x).min() >= MIN_STREET_GAP_M
     assert world.roads.clearance(world.trees[:, :2]).min() > 0.0
+    assert _low_furniture_clearance_m(world) > 0.0  # embankment walls used to reach the deck
 
 
 def test_same_seed_same_world_and_new_seed_new_world():

@@ -37,8 +37,9 @@ from helios_lpr.simulation.world import World, build_world
 BASE_STAMP_NS = 1_690_000_000_000_000_000  # 2023-07-22, the HeLiPR era
 DAY_NS = 86_400 * 10**9
 FRAME_NS = 100_000_000
-# Bumped when the same preset and seed start to give other scans (2: bridge streets a block apart).
-SIMULATOR_VERSION = 2
+# Bumped when the same preset and seed start to give other scans (2: bridge side streets a block
+# apart; 3: embankment walls stop short of the bridge decks).
+SIMULATOR_VERSION = 3
 _PURPOSE = {"world": 0, "route": 1, "session": 2, "dynamic": 3, "sensor": 4}
 _SENSOR_CODE = {"Aeva": 0, "Avia": 1, "Ouster": 2, "Velodyne": 3, "OS1": 4, "HDL64": 5}
 _RAW_SENSORS = ("Aeva", "Avia", "Ouster", "Velodyne")  # the HeLiPR raw layouts

@@ -417,7 +417,8 @@ def _bridges(
     for y in river:
         for x in np.arange(x0, x1, 10.0):
             c = np.array([x + 5.0, y])
-            if roads.bridge_clearance(c[None])[0] < 2.0:
+            along = np.stack([np.linspace(x, x + 10.0, 11), np.full(11, y)], 1)
+            if roads.bridge_clearance(along).min() < 1.0:  # the wall stops short of the deck
                 continue
             z = float(terrain.height(c[0], c[1]))
             mb.box(
