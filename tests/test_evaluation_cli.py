@@ -176,6 +176,7 @@ def test_evaluate_checkpoint_path_uses_load_model_and_describe(dataset, tmp_path
     assert result.exit_code == 0, result.output
     assert loaded == [run / "best.safetensors"]
     assert len(json.loads(out.read_text())["pairs"][0]["recall"]) == 30
+    assert "| run |" in result.output  # the table row is named by the run folder, not "best"
 
 
 @pytest.mark.slow

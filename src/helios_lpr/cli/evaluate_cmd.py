@@ -69,7 +69,9 @@ def _describer(method: str | None, checkpoint: Path | None, batch_size: int):
     from helios_lpr.training.checkpoint import load_model
 
     file = _checkpoint_file(checkpoint)
-    return model_describer(load_model(file), batch_size), None, file.stem
+    # A run folder names the method (runs/demo/runs/helios-s); its files are all called best/last.
+    label = Path(checkpoint).name if Path(checkpoint).is_dir() else file.stem
+    return model_describer(load_model(file), batch_size), None, label
 
 
 def _sources(descriptors: Path | None, method: str | None, checkpoint: Path | None) -> None:
