@@ -20,15 +20,10 @@ def closest_obstacle_m(plan) -> float:
     furniture."""
     from scipy.spatial import cKDTree
 
-    from helios_lpr.simulation.mesh import Material
+    from helios_lpr.simulation.world import low_furniture_xy_m
 
     world = plan.world
-    furniture = np.isin(
-        world.static.material, [Material.POLE, Material.SIGN, Material.WALL, Material.FENCE]
-    )
-    corners = world.static.triangles()[furniture].reshape(-1, 3)
-    low = corners[:, 2] - world.terrain.height(corners[:, 0], corners[:, 1]) < 2.5
-    tree = cKDTree(np.concatenate([world.trees[:, :2], corners[low, :2]]))
+    tree = cKDTree(np.concatenate([world.trees[:, :2], low_furniture_xy_m(world)]))
     return min(float(tree.query(r.positions_m[:, :2])[0].min()) for r in plan.routes)
 
 

@@ -13,12 +13,9 @@ from helios_lpr.simulation.session import make_route, session_path
 
 def _low_furniture_clearance_m(world) -> float:
     """Distance from the lanes to the nearest pole, sign, wall or fence below the lamp arms."""
-    furniture = np.isin(
-        world.static.material, [Material.POLE, Material.SIGN, Material.WALL, Material.FENCE]
-    )
-    corners = world.static.triangles()[furniture].reshape(-1, 3)
-    low = corners[:, 2] - world.terrain.height(corners[:, 0], corners[:, 1]) < 2.5
-    return float(world.roads.clearance(corners[low, :2]).min())
+    from helios_lpr.simulation.world import low_furniture_xy_m
+
+    return float(world.roads.clearance(low_furniture_xy_m(world)).min())
 
 
 @pytest.fixture(scope="module")

@@ -53,6 +53,19 @@ class World:
     river_y_m: tuple[float, float] | None = None
 
 
+LOW_FURNITURE = (Material.POLE, Material.SIGN, Material.WALL, Material.FENCE)
+LAMP_ARM_HEIGHT_M = 2.5  # furniture below this can stand in a vehicle's way; lamp arms overhang
+
+
+def low_furniture_xy_m(world: World) -> np.ndarray:
+    """(N, 2) ground positions of the static furniture corners a vehicle could drive into: poles,
+    signs, walls and fences below the lamp arms (the arms reach over the lane by design)."""
+    corners = world.static.triangles()[np.isin(world.static.material, LOW_FURNITURE)]
+    corners = corners.reshape(-1, 3)
+    ground = world.terrain.height(corners[:, 0], corners[:, 1])
+    return corners[corners[:, 2] - ground < LAMP_ARM_HEIGHT_M, :2]
+
+
 class Occupancy:
     """1 m raster of reserved ground (roads, sidewalks, lots) to keep objects from overlapping."""
 
