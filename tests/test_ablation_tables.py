@@ -165,6 +165,49 @@ def test_identical_config_of_another_table_is_shared_not_retrained(tmp_path):
                     tmp_path / "loss" / "tsap", False, progress=False, share_root=tmp_path)
 
 
+def test_a_dims_row_that_restates_the_base_model_is_the_full_config():
+    for model, row in (("helios", "(64, 128, 256) (full)"), ("helios-s", "(8, 32, 0)")):
+        budget = Budget(model=model, epochs=1)
+        full = dump_config(variant_config(TABLES["loss"]["TSAP + guided triplet (full)"], budget))
+        assert dump_config(variant_config(TABLES["dims"][row], budget)) == full
+        assert "num_clusters" not in full
+        other = variant_config(TABLES["dims"]["(16, 32, 0)"], budget).model
+        assert build_model(other.name, **dict(other.overrides)).descriptor_dim == 16 * 32
+
+
+def test_shared_row_without_runtime_times_the_twins_model_without_training(tmp_path, monkeypatch):
+    from helios_lpr import demo
+    from helios_lpr.evaluation import descriptors
+    from helios_lpr.training import checkpoint
+
+    budget = Budget(model="helios-s", epochs=1)
+    loss_full = TABLES["loss"]["TSAP + guided triplet (full)"]
+    first = tmp_path / "loss" / "full"
+    (first / "run").mkdir(parents=True)
+    (first / "config.yaml").write_text(dump_config(variant_config(loss_full, budget)))
+    cells = {"Aeva": (0.3, 0.4), "Ouster": (0.5, 0.6)}
+    (first / "result.json").write_text(json.dumps(VariantResult(loss_full.name, cells).to_json()))
+    asked: list = []
+
+    class _Runtime:
+        def to_dict(self):
+            return {"inference_ms": 70.0, "retrieval_ms": 0.4}
+
+    def fake_trained(data_dir, run_dir, config, progress):
+        asked.append(run_dir)
+        return run_dir / "best.safetensors"
+
+    monkeypatch.setattr(demo, "ensure_trained", fake_trained)
+    monkeypatch.setattr(checkpoint, "load_model", lambda path: path)
+    monkeypatch.setattr(descriptors, "model_describer", lambda model: model)
+    monkeypatch.setattr(demo, "runtime_of", lambda *args: _Runtime())
+    got = run_variant(TABLES["dims"]["(8, 32, 0)"], budget, tmp_path / "data",
+                      tmp_path / "dims" / "8_32_0", True, progress=False, share_root=tmp_path)
+    assert asked == [first / "run"]  # the twin's finished run, not a new one
+    assert got.cells == cells and got.runtime == {"inference_ms": 70.0, "retrieval_ms": 0.4}
+    assert got.extra["shared_with"] == str(first)
+
+
 def test_changed_budget_refuses_the_old_folder(tmp_path):
     variant = TABLES["loss"]["TSAP only"]
     folder = tmp_path / "v"

@@ -171,9 +171,27 @@ def variant_config(variant: Variant, budget: Budget) -> HeliosConfig:
     budget_overrides = ["train.max_minutes=null"] if budget.minutes is None else []
     budget_overrides.append("train.val_before=false")  # every variant starts from the same init
     try:
-        return apply_overrides(config, [*budget_overrides, *variant.overrides])
+        config = apply_overrides(config, [*budget_overrides, *variant.overrides])
     except ValueError as exc:
         raise ValueError(f"ablation variant {variant.name!r}: {exc}") from exc
+    return _without_preset_overrides(config)
+
+
+def _without_preset_overrides(config: HeliosConfig) -> HeliosConfig:
+    """Drop model overrides that restate the preset ((8, 32, 0) on a helios-s base).
+
+    So a variant that is the base model has the base config's text and shares its run.
+    """
+    from helios_lpr.model.registry import HELIOS_PRESETS
+
+    preset = HELIOS_PRESETS.get(config.model.name, {})
+    kept = {k: v for k, v in config.model.overrides.items() if preset.get(k, _UNSET) != v}
+    if kept == config.model.overrides:
+        return config
+    return config.model_copy(update={"model": config.model.model_copy(update={"overrides": kept})})
+
+
+_UNSET = object()
 
 
 def ablation_cells(result: Any, db_sensors: tuple[str, ...] = DB_SENSORS) -> dict[str, Cell | None]:
@@ -266,14 +284,15 @@ def _slug(name: str) -> str:
     return "_".join(part for part in keep.split("_") if part)
 
 
-def _finished_twin(out_root: Path, config_text: str, with_runtime: bool) -> Path | None:
-    """A finished variant folder under ``out_root`` (any table) that ran exactly this config."""
-    for config_path in sorted(out_root.glob("*/*/config.yaml")):
-        done = config_path.parent / "result.json"
-        if done.exists() and config_path.read_text() == config_text:
-            if not with_runtime or json.loads(done.read_text()).get("runtime") is not None:
-                return done
-    return None
+def _finished_twin(out_root: Path, config_text: str) -> Path | None:
+    """A finished variant folder under ``out_root`` (any table) that ran exactly this config.
+
+    One that was trained here is preferred to one that itself reused another's run.
+    """
+    twins = [p.parent / "result.json" for p in sorted(out_root.glob("*/*/config.yaml"))
+             if (p.parent / "result.json").exists() and p.read_text() == config_text]
+    trained = [t for t in twins if (t.parent / "run").is_dir()]
+    return (trained or twins or [None])[0]
 
 
 def run_variant(variant: Variant, budget: Budget, data_dir: Path, out_dir: Path,
@@ -300,10 +319,15 @@ def run_variant(variant: Variant, budget: Budget, data_dir: Path, out_dir: Path,
     config_path.write_text(text)
     if done.exists():
         return VariantResult.from_json(json.loads(done.read_text()))
-    twin = _finished_twin(share_root, text, with_runtime) if share_root is not None else None
+    twin = _finished_twin(share_root, text) if share_root is not None else None
     if twin is not None:
         shared = VariantResult.from_json(json.loads(twin.read_text()))
-        shared = dataclasses.replace(shared, name=variant.name,
+        runtime = shared.runtime
+        if with_runtime and runtime is None:  # the twin's table did not time it: time its model
+            describer = model_describer(load_model(ensure_trained(data_dir, twin.parent / "run",
+                                                                  config, progress)))
+            runtime = runtime_of(describer, None, data_dir, budget.runtime_scans).to_dict()
+        shared = dataclasses.replace(shared, name=variant.name, runtime=runtime,
                                      extra={**shared.extra, "shared_with": str(twin.parent)})
         done.write_text(json.dumps(shared.to_json(), indent=1))
         return shared

@@ -29,10 +29,14 @@ def _lazy(module: str, function: str, **defaults: Any) -> Callable[..., nn.Modul
 
 _helios = partial(_lazy, "helios_lpr.model.helios_net", "build_helios")
 
+# HeLiOS (m, l, e) = (64, 128, 256) -> 8448-d; HeLiOS-S (8, 32, 0) -> 256-d (NETWORK.md 4).
+HELIOS_PRESETS: dict[str, dict[str, int]] = {
+    "helios": {"num_clusters": 64, "cluster_dim": 128, "token_dim": 256},
+    "helios-s": {"num_clusters": 8, "cluster_dim": 32, "token_dim": 0},
+}
+
 MODELS: dict[str, Callable[..., nn.Module]] = {  # name -> constructor(**overrides)
-    # HeLiOS (m, l, e) = (64, 128, 256) -> 8448-d; HeLiOS-S (8, 32, 0) -> 256-d (NETWORK.md 4).
-    "helios": _helios(num_clusters=64, cluster_dim=128, token_dim=256),
-    "helios-s": _helios(num_clusters=8, cluster_dim=32, token_dim=0),
+    **{name: _helios(**preset) for name, preset in HELIOS_PRESETS.items()},
     # Baselines of Table I (issue 8, PROTOCOL.md 5), helios_lpr/model/baselines/.
     "minkloc3dv2": _lazy("helios_lpr.model.baselines.minkloc3dv2", "build_minkloc3dv2"),
     "pointnetvlad": _lazy("helios_lpr.model.baselines.pointnetvlad", "PointNetVLAD"),
