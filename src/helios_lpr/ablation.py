@@ -185,13 +185,8 @@ def _without_preset_overrides(config: HeliosConfig) -> HeliosConfig:
     from helios_lpr.model.registry import HELIOS_PRESETS
 
     preset = HELIOS_PRESETS.get(config.model.name, {})
-    kept = {k: v for k, v in config.model.overrides.items() if preset.get(k, _UNSET) != v}
-    if kept == config.model.overrides:
-        return config
+    kept = {k: v for k, v in config.model.overrides.items() if k not in preset or preset[k] != v}
     return config.model_copy(update={"model": config.model.model_copy(update={"overrides": kept})})
-
-
-_UNSET = object()
 
 
 def ablation_cells(result: Any, db_sensors: tuple[str, ...] = DB_SENSORS) -> dict[str, Cell | None]:
