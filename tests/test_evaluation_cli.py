@@ -179,6 +179,58 @@ def test_evaluate_checkpoint_path_uses_load_model_and_describe(dataset, tmp_path
     assert "| run |" in result.output  # the table row is named by the run folder, not "best"
 
 
+def test_evaluate_cache_resumes_a_stopped_run_and_refuses_another_checkpoint(
+    dataset, tmp_path, monkeypatch
+):
+    import helios_lpr.training.checkpoint as checkpoint
+
+    root, *_ = dataset
+    run, cache = tmp_path / "run", tmp_path / "cache"
+    run.mkdir()
+    (run / "best.safetensors").write_bytes(b"weights A")
+    described = []
+
+    class Counting(_MeanModel):
+        def __call__(self, batch):
+            described.append(len(batch))
+            return super().__call__(batch)
+
+    monkeypatch.setattr(checkpoint, "load_model", lambda path: Counting())
+    args = ["evaluate", root, "--place", "Town", "--checkpoint", run,
+            "--pair", "Town01-Ouster:Town02-Aeva"]  # fmt: skip
+    assert _run(*args, "--json", tmp_path / "plain.json").exit_code == 0
+    first = _run(*args, "--cache", cache, "--json", tmp_path / "cached.json")
+    assert first.exit_code == 0, first.output
+    assert sorted(p.name for p in cache.iterdir()) == [
+        "Town01-Ouster.npy", "Town02-Aeva.npy", "source.txt"
+    ]  # fmt: skip
+    plain = json.loads((tmp_path / "plain.json").read_text())
+    assert json.loads((tmp_path / "cached.json").read_text()) == plain
+
+    (cache / "Town02-Aeva.npy").unlink()  # as if stopped before the second folder was done
+    described.clear()
+    resumed = _run(*args, "--cache", cache, "--json", tmp_path / "resumed.json")
+    assert resumed.exit_code == 0, resumed.output
+    assert sum(described) == N_SCANS  # only the missing folder was described again
+    assert json.loads((tmp_path / "resumed.json").read_text()) == plain
+
+    (run / "best.safetensors").write_bytes(b"weights B")
+    other = _run(*args, "--cache", cache)
+    assert other.exit_code == 2 and "descriptor cache of another source" in other.output
+
+
+def test_evaluate_cache_rejects_a_folder_that_changed(dataset, tmp_path):
+    root, *_ = dataset
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "source.txt").write_text("method solid\n")
+    np.save(cache / "Town01-Ouster.npy", np.zeros((N_SCANS - 1, 4), np.float32))
+    result = _run("evaluate", root, "--place", "Town", "--method", "solid", "--cache", cache,
+                  "--pair", "Town01-Ouster:Town02-Velodyne")  # fmt: skip
+    assert result.exit_code == 2
+    assert f"cached shape ({N_SCANS - 1}, 4) but Town01-Ouster has {N_SCANS} scans" in result.output
+
+
 @pytest.mark.slow
 def test_evaluate_real_checkpoint(tmp_path):
     from helios_lpr.config import HeliosConfig

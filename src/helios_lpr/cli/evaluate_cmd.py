@@ -74,6 +74,15 @@ def _describer(method: str | None, checkpoint: Path | None, batch_size: int):
     return model_describer(load_model(file), batch_size), None, label
 
 
+def _cache_source(method: str | None, checkpoint: Path | None) -> str:
+    """What --cache records as the descriptors' maker: the method name or the weights' hash."""
+    from helios_lpr.evaluation.descriptors import file_sha256
+
+    if method is not None:
+        return f"method {method}"
+    return f"checkpoint sha256:{file_sha256(_checkpoint_file(checkpoint))}"
+
+
 def _sources(descriptors: Path | None, method: str | None, checkpoint: Path | None) -> None:
     given = [x for x in (descriptors, method, checkpoint) if x is not None]
     if len(given) != 1:
@@ -160,6 +169,11 @@ def evaluate_cmd(
     save_descriptors: Path | None = typer.Option(
         None, "--save-descriptors", help="Store computed descriptors (.npz) for reuse."
     ),
+    cache: Path | None = typer.Option(
+        None,
+        "--cache",
+        help="Keep each folder's descriptors here as it is done; a stopped run resumes from them.",
+    ),
     runtime: bool = typer.Option(False, "--runtime", help="Also time inference and retrieval."),
     config: Path | None = typer.Option(None, "--config", help="YAML config (section `eval`)."),
     set_: list[str] = typer.Option(
@@ -180,6 +194,8 @@ def evaluate_cmd(
       helios evaluate data/test --place Town --method scancontext --json sc.json\n
       helios evaluate data/test --place Town --checkpoint runs/latest --runtime --report
       reports/helios\n
+      helios evaluate data/test --place Town --checkpoint runs/logg3d --cache cache/logg3d
+      --json logg3d.json   (stopped? the same command resumes from cache/logg3d)\n
       helios evaluate data/test --place Bridge --descriptors bridge.npz --group Bridge01=1,4
       --group Bridge02=2,3 --json bridge.json\n
       helios evaluate data/test --place Roundabout --descriptors r.npz --set
@@ -189,12 +205,18 @@ def evaluate_cmd(
       helipr_validation_query.pickle --descriptors town.npz --json town.json
     """
     from helios_lpr.config import load_config
-    from helios_lpr.evaluation.descriptors import describe_location, load_descriptors
+    from helios_lpr.evaluation.descriptors import (
+        describe_location,
+        load_descriptors,
+        open_descriptor_cache,
+    )
     from helios_lpr.evaluation.descriptors import save_descriptors as save_npz
     from helios_lpr.evaluation.protocol import evaluate, table_pairs
 
     try:
         _sources(descriptors, method, checkpoint)
+        if cache is not None and descriptors is not None:
+            raise ValueError("--cache is for --method/--checkpoint; --descriptors is read as it is")
         cfg = load_config(config, set_).eval
         groups, pairs = _parse_groups(group), _parse_pairs(pair)
         if (db_pickle is None) != (query_pickle is None):
@@ -221,7 +243,12 @@ def evaluate_cmd(
             label = descriptors.stem
         else:
             describe, retriever, label = _describer(method, checkpoint, cfg.batch_size)
-            desc = describe_location(location, describe, needed, cfg.batch_size, progress=True)
+            cache_dir = None
+            if cache is not None:
+                cache_dir = open_descriptor_cache(cache, _cache_source(method, checkpoint))
+            desc = describe_location(
+                location, describe, needed, cfg.batch_size, progress=True, cache_dir=cache_dir
+            )
             if save_descriptors is not None:
                 save_npz(save_descriptors, desc)
                 typer.echo(f"wrote {save_descriptors}")

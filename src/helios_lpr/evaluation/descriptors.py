@@ -48,8 +48,13 @@ def describe_location(
     batch_size: int = 32,
     progress: bool = False,
     loader: Callable[[Path], np.ndarray] | None = None,
+    cache_dir: Path | None = None,
 ) -> dict[str, np.ndarray]:
-    """folder -> (N, D) float32 descriptors in trajectory.csv row order (default: all folders)."""
+    """folder -> (N, D) float32 descriptors in trajectory.csv row order (default: all folders).
+
+    With ``cache_dir`` (see `open_descriptor_cache`) each folder is kept as <folder>.npy as soon
+    as it is done, and folders already there are read back, so a stopped run resumes.
+    """
     from tqdm import tqdm
 
     if loader is None:
@@ -59,24 +64,93 @@ def describe_location(
             return load_scan(path, "benchmark")
 
     names = list(folders) if folders is not None else location.names
-    total = sum(len(location.sequences[location.names.index(n)]) for n in names)
-    out: dict[str, np.ndarray] = {}
+    seqs = {n: location.sequences[location.names.index(n)] for n in names}
+    out = {n: _read_cached(cache_dir, n, len(seqs[n])) for n in names} if cache_dir else {}
+    todo = [n for n in names if out.get(n) is None]
+    total = sum(len(seqs[n]) for n in todo)
     with tqdm(total=total, desc="describe", unit="scan", disable=not progress) as bar:
-        for name in names:
-            seq = location.sequences[location.names.index(name)]
-            chunks = []
-            for start in range(0, len(seq), batch_size):
-                paths = seq.scan_paths[start : start + batch_size]
-                chunk = np.asarray(describe([loader(p) for p in paths]), dtype=np.float32)
-                if chunk.ndim != 2 or len(chunk) != len(paths):
-                    raise ValueError(
-                        f"{name}: describe returned shape {chunk.shape} for "
-                        f"{len(paths)} scans (expected ({len(paths)}, D))"
-                    )
-                chunks.append(chunk)
-                bar.update(len(paths))
-            out[name] = np.concatenate(chunks) if chunks else np.zeros((0, 0), np.float32)
-    return out
+        for name in todo:
+            paths = seqs[name].scan_paths
+            out[name] = _describe_folder(name, paths, describe, batch_size, loader, bar)
+            if cache_dir is not None:
+                _write_cached(cache_dir, name, out[name])
+    return {n: out[n] for n in names}
+
+
+def _describe_folder(
+    name: str,
+    paths: list[Path],
+    describe: DescribeBatch,
+    batch_size: int,
+    loader: Callable[[Path], np.ndarray],
+    bar: Any,
+) -> np.ndarray:
+    """(N, D) descriptors of one folder's scans, ``batch_size`` at a time."""
+    chunks = []
+    for start in range(0, len(paths), batch_size):
+        batch = paths[start : start + batch_size]
+        chunk = np.asarray(describe([loader(p) for p in batch]), dtype=np.float32)
+        if chunk.ndim != 2 or len(chunk) != len(batch):
+            raise ValueError(
+                f"{name}: describe returned shape {chunk.shape} for "
+                f"{len(batch)} scans (expected ({len(batch)}, D))"
+            )
+        chunks.append(chunk)
+        bar.update(len(batch))
+    return np.concatenate(chunks) if chunks else np.zeros((0, 0), np.float32)
+
+
+def open_descriptor_cache(cache_dir: str | Path, source: str) -> Path:
+    """Create (or reopen) a per-folder descriptor cache for one source (method or checkpoint).
+
+    ``source`` identifies what made the descriptors (e.g. ``checkpoint sha256:...``); it is kept
+    in source.txt, and reopening the folder for another source raises instead of mixing the two.
+    """
+    cache_dir = Path(cache_dir)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    stamp = cache_dir / "source.txt"
+    if stamp.exists():
+        kept = stamp.read_text().strip()
+        if kept != source:
+            raise ValueError(
+                f"{cache_dir}: descriptor cache of another source ({kept}, not {source}); "
+                "give another --cache folder or delete this one"
+            )
+    else:
+        stamp.write_text(source + "\n")
+    return cache_dir
+
+
+def file_sha256(path: str | Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _read_cached(cache_dir: Path, name: str, n_scans: int) -> np.ndarray | None:
+    path = cache_dir / f"{name}.npy"
+    if not path.exists():
+        return None
+    try:
+        desc = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: cannot read cached descriptors: {exc}") from exc
+    if desc.ndim != 2 or len(desc) != n_scans:
+        raise ValueError(
+            f"{path}: cached shape {desc.shape} but {name} has {n_scans} scans "
+            "(the folder changed since; delete the cache)"
+        )
+    return desc
+
+
+def _write_cached(cache_dir: Path, name: str, desc: np.ndarray) -> None:
+    tmp = cache_dir / f"{name}.tmp.npy"
+    np.save(tmp, desc)
+    tmp.replace(cache_dir / f"{name}.npy")  # atomic: a killed run never leaves half a file
 
 
 def load_descriptors(path: str | Path) -> dict[str, np.ndarray]:
