@@ -208,6 +208,37 @@ def test_shared_row_without_runtime_times_the_twins_model_without_training(tmp_p
     assert got.extra["shared_with"] == str(first)
 
 
+def test_a_reused_twin_leads_to_the_folder_that_trained_it(tmp_path, monkeypatch):
+    from helios_lpr import demo
+    from helios_lpr.evaluation import descriptors
+    from helios_lpr.training import checkpoint
+
+    budget = Budget(model="helios-s", epochs=1)
+    text = dump_config(variant_config(TABLES["loss"]["TSAP + guided triplet (full)"], budget))
+    cells = {"Aeva": (0.3, 0.4), "Ouster": (0.5, 0.6)}
+    origin = tmp_path / "loss" / "full"  # trained; its result.json was deleted, run/ stays
+    (origin / "run").mkdir(parents=True)
+    reused = tmp_path / "attention" / "full"  # the only finished twin left: itself a reuse
+    reused.mkdir(parents=True)
+    (reused / "config.yaml").write_text(text)
+    result = VariantResult("full", cells, extra={"shared_with": str(origin)})
+    (reused / "result.json").write_text(json.dumps(result.to_json()))
+    asked: list = []
+
+    class _Runtime:
+        def to_dict(self):
+            return {"inference_ms": 70.0, "retrieval_ms": 0.4}
+
+    monkeypatch.setattr(demo, "ensure_trained", lambda d, run_dir, c, p: asked.append(run_dir))
+    monkeypatch.setattr(checkpoint, "load_model", lambda path: path)
+    monkeypatch.setattr(descriptors, "model_describer", lambda model: model)
+    monkeypatch.setattr(demo, "runtime_of", lambda *args: _Runtime())
+    got = run_variant(TABLES["dims"]["(8, 32, 0)"], budget, tmp_path / "data",
+                      tmp_path / "dims" / "8_32_0", True, progress=False, share_root=tmp_path)
+    assert asked == [origin / "run"]  # not reused / "run", which would train a new model there
+    assert got.extra["shared_with"] == str(origin) and got.cells == cells
+
+
 def test_changed_budget_refuses_the_old_folder(tmp_path):
     variant = TABLES["loss"]["TSAP only"]
     folder = tmp_path / "v"

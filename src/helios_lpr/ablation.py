@@ -317,13 +317,15 @@ def run_variant(variant: Variant, budget: Budget, data_dir: Path, out_dir: Path,
     twin = _finished_twin(share_root, text) if share_root is not None else None
     if twin is not None:
         shared = VariantResult.from_json(json.loads(twin.read_text()))
+        # a twin that itself reused a run points at the folder that trained it
+        origin = Path(shared.extra.get("shared_with") or twin.parent)
         runtime = shared.runtime
         if with_runtime and runtime is None:  # the twin's table did not time it: time its model
-            describer = model_describer(load_model(ensure_trained(data_dir, twin.parent / "run",
+            describer = model_describer(load_model(ensure_trained(data_dir, origin / "run",
                                                                   config, progress)))
             runtime = runtime_of(describer, None, data_dir, budget.runtime_scans).to_dict()
         shared = dataclasses.replace(shared, name=variant.name, runtime=runtime,
-                                     extra={**shared.extra, "shared_with": str(twin.parent)})
+                                     extra={**shared.extra, "shared_with": str(origin)})
         done.write_text(json.dumps(shared.to_json(), indent=1))
         return shared
     start = time.perf_counter()
