@@ -200,5 +200,6 @@ def test_attention_lr_scale_gives_the_window_attention_its_own_learning_rate():
     assert rest["lr"] == 1e-3 and mixed["lr"] == pytest.approx(1e-4)
     assert {id(p) for p in mixed["params"]} == attention and attention
     assert len(rest["params"]) + len(mixed["params"]) == len(list(model.parameters()))
+    scaled.step()  # no gradients: changes nothing, but keeps torch's step order (no warning)
     scheduler.step()  # the LR steps scale both groups
     assert rest["lr"] == pytest.approx(1e-4) and mixed["lr"] == pytest.approx(1e-5)
