@@ -6,6 +6,7 @@ with ``helios_lpr.io.load_scan(path, "benchmark")``, i.e. metres in the sensor f
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -148,7 +149,9 @@ def _read_cached(cache_dir: Path, name: str, n_scans: int) -> np.ndarray | None:
 
 
 def _write_cached(cache_dir: Path, name: str, desc: np.ndarray) -> None:
-    tmp = cache_dir / f"{name}.tmp.npy"
+    # a per-process temporary name, as for the training caches: two runs sharing one cache
+    # (e.g. a second one given --pair) never write into the same file
+    tmp = cache_dir / f".{name}.{os.getpid()}.tmp.npy"
     np.save(tmp, desc)
     tmp.replace(cache_dir / f"{name}.npy")  # atomic: a killed run never leaves half a file
 
