@@ -146,13 +146,15 @@ def rerank(
     db_sensors: list[str] | None = None,
     every: int = 1,
     descriptors: dict[str, Path] | None = None,
+    groups: dict[str, list[int]] | None = None,
 ) -> dict[str, dict]:
     """AR@1 without / with re-ranking per method, verification and retrieval ms per query.
 
     ``every`` > 1 verifies every n-th query row only (``EveryNthQuery``); ``ar1`` is then the whole
     place's and ``ar1_subset`` / ``ar1_rerank`` both score the verified queries alone.
     ``descriptors``: method -> a descriptor .npz of this place to use instead of describing.
-    ``db_sensors`` keeps the Table I pairs of these database sensors only (default: all). Clouds
+    ``db_sensors`` keeps the Table I pairs of these database sensors only (default: all).
+    ``groups``: Table I groups, label -> sessions (e.g. {"Bridge01": [1, 4]}), as `evaluate`'s. Clouds
     and registration scores are shared by the methods: a (query, candidate) pair that an earlier
     method verified costs nothing later, so ``rerank_ms_per_query`` is measured on the first
     method alone and the later ones show what their new pairs cost.
@@ -168,7 +170,7 @@ def rerank(
     om = load_overlap(root / f"overlap_{place}.npz", location)
     pairs = [
         (d, q)
-        for d, q in table_pairs(location)
+        for d, q in table_pairs(location, groups=groups)
         if db_sensors is None or FolderName.parse(d).sensor in db_sensors
     ]
     clouds: dict = {}  # prepared once, shared by the methods' rerankers
@@ -184,11 +186,13 @@ def rerank(
         else:
             desc = describe_location(location, describe, progress=False)
         start = time.perf_counter()
-        plain = evaluate(desc, om, location, retriever=retriever, pairs=pairs)
+        plain = evaluate(desc, om, location, retriever=retriever, pairs=pairs, groups=groups)
         plain_s = time.perf_counter() - start
         reranker = LocationReranker(location, depth, clouds=clouds, scores=scores)
         chosen = reranker if every == 1 else EveryNthQuery(reranker, every)
-        verified = evaluate(desc, om, location, retriever=retriever, pairs=pairs, reranker=chosen)
+        verified = evaluate(
+            desc, om, location, retriever=retriever, pairs=pairs, groups=groups, reranker=chosen
+        )
         all_queries = max(1, sum(p.num_queries for p in plain.pairs))  # verified or not
         out[method] = {
             "ar1": _ar1(plain),
@@ -227,6 +231,8 @@ def main() -> None:
     rr.add_argument("--descriptors", action="append", default=[], metavar="METHOD=NPZ",
                     help="reuse a method's descriptors (.npz of `helios evaluate "
                     "--save-descriptors`); repeatable")
+    rr.add_argument("--group", action="append", default=[], metavar="LABEL=SESSIONS",
+                    help="Table I group as in `helios evaluate`, e.g. Bridge01=1,4; repeatable")
     rr.add_argument("--out", type=Path)
     args = parser.parse_args()
     if args.what == "latency":
@@ -245,9 +251,16 @@ def main() -> None:
             print(json.dumps(r))
         return
     sensors = args.db_sensors.split(",") if args.db_sensors else None
+    groups = {}
+    for item in args.group:
+        label, _, sessions = item.partition("=")
+        if not label or not sessions:
+            parser.error(f"--group {item!r} is not of the form LABEL=1,4")
+        groups[label] = [int(s) for s in sessions.split(",")]
     result = rerank(
         args.root, args.place, args.depth, args.methods.split(","), sensors, args.query_every,
         {m: Path(f) for m, _, f in (d.partition("=") for d in args.descriptors)},
+        groups or None,
     )
     for method, r in result.items():
         print(
