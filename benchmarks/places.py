@@ -155,9 +155,9 @@ def rerank(
     ``descriptors``: method -> a descriptor .npz of this place to use instead of describing.
     ``db_sensors`` keeps the Table I pairs of these database sensors only (default: all).
     ``groups``: Table I groups, label -> sessions (e.g. {"Bridge01": [1, 4]}), as `evaluate`'s.
-    Clouds and registration scores are shared by the methods: a (query, candidate) pair that an earlier
-    method verified costs nothing later, so ``rerank_ms_per_query`` is measured on the first
-    method alone and the later ones show what their new pairs cost.
+    Clouds and registration scores are shared by the methods: a (query, candidate) pair that an
+    earlier method verified costs nothing later, so ``rerank_ms_per_query`` is measured on the
+    first method alone and the later ones show what their new pairs cost.
     """
     from helios_lpr.evaluation.descriptors import describe_location, load_descriptors
     from helios_lpr.evaluation.protocol import evaluate, table_pairs
