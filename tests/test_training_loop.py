@@ -116,6 +116,20 @@ def test_time_budget_stops_mid_epoch_and_resume_finishes(tmp_path):
     assert [r["epoch"] for r in rows] == [1, 2, 3] and all(r["complete"] for r in rows)
 
 
+def test_step_budget_stops_mid_epoch_and_holds_across_resume(tmp_path):
+    run = tmp_path / "run"
+    trainer = make_trainer(run, ["train.epochs=3", "train.steps_per_epoch=2",
+                                 "train.max_steps=3"], validate=False)
+    rows = trainer.fit()
+    assert trainer.state.global_step == 3 and [r["steps"] for r in rows] == [2, 1]
+    assert rows[-1]["complete"] is False
+    resumed = make_trainer(run, ["train.epochs=3", "train.steps_per_epoch=2",
+                                 "train.max_steps=3"], validate=False)
+    resumed.resume()
+    resumed.fit()  # the budget is spent: no further step
+    assert resumed.state.global_step == 3
+
+
 def test_load_model_rejects_foreign_files(tmp_path):
     bad = tmp_path / "x.safetensors"
     bad.write_bytes(b"not a checkpoint")

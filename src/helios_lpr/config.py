@@ -139,6 +139,9 @@ class TrainConfig(Section):
     checkpoint_every_steps: int = Field(50, ge=1)
     # wall-clock budget; ends the epoch at the next step, then stops (0: after one step)
     max_minutes: float | None = Field(None, ge=0)
+    # step budget over the whole run (resumes included): unlike max_minutes it gives the same
+    # training on any machine and under any load; ends the epoch there, then stops
+    max_steps: int | None = Field(None, ge=1)
 
     @field_validator("amp", mode="before")
     @classmethod

@@ -303,7 +303,7 @@ class Trainer:
         if self.cfg.val_before and self.state.global_step == 0 and not self.state.epoch_rows:
             self._validate_untrained()
         start = time.monotonic()
-        stop = False
+        stop = self._steps_spent()
         while self.sampler.epoch < self.cfg.epochs and not stop:
             epoch_start = time.monotonic()
             total = len(self.sampler)
@@ -321,7 +321,9 @@ class Trainer:
                 if self.state.global_step % self.cfg.checkpoint_every_steps == 0:
                     self.save_last()
                     self._write_logs()
-                over = budget_s is not None and time.monotonic() - start > budget_s
+                over = self._steps_spent() or (
+                    budget_s is not None and time.monotonic() - start > budget_s
+                )
                 if distributed.any_rank(over, self.dist, self.device):  # ranks stop together
                     stop = True
                     break
@@ -340,6 +342,9 @@ class Trainer:
 
             plot_training_curves(self.run_dir, self.run_dir / "curves.png")
         return list(self.state.epoch_rows or [])
+
+    def _steps_spent(self) -> bool:
+        return self.cfg.max_steps is not None and self.state.global_step >= self.cfg.max_steps
 
     def _record_step(self, terms: dict[str, float]) -> None:
         self.state.global_step += 1
