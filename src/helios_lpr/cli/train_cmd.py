@@ -53,6 +53,7 @@ def train_cmd(
     Examples:\n
       helios train --data data --model helios-s --epochs 80 --out runs/helios-s\n
       helios train --data data --out runs/quick --max-minutes 5 --set train.batch_size=256\n
+      helios train --data data --out runs/steps --set train.max_steps=500   (load-independent)\n
       helios train --data data --out runs/ablation --set loss.kind=triplet_both\n
       helios train --resume runs/helios-s --epochs 100\n
       helios train --data data --tuples data/training.pickle --device cuda --out runs/release
