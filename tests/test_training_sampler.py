@@ -102,6 +102,24 @@ def test_augmentation_removes_points_instead_of_zeroing():
     )
 
 
+def test_scan_yaw_turns_each_scan_on_its_own_and_is_off_by_default():
+    xyz = ring_scan()
+    off = AugmentConfig(jitter_sigma=0.0, max_remove_fraction=0.0, translate_sigma=0.0,
+                        block_probability=0.0)
+    # Off: the same output and the same random stream as before the option existed.
+    assert np.array_equal(augment_scan(xyz, np.random.default_rng(3), off), xyz)
+    on = AugmentConfig(**{**off.__dict__, "scan_yaw_deg": 180.0})
+    rng = np.random.default_rng(3)
+    turned = [augment_scan(xyz, rng, on) for _ in range(2)]
+    for out in turned:  # a rotation about the sensor: ranges and heights kept
+        np.testing.assert_allclose(np.linalg.norm(out[:, :2], axis=1),
+                                   np.linalg.norm(xyz[:, :2], axis=1), rtol=1e-5)
+        np.testing.assert_array_equal(out[:, 2], xyz[:, 2])
+    angles = [np.arctan2(o[0, 1], o[0, 0]) - np.arctan2(xyz[0, 1], xyz[0, 0]) for o in turned]
+    assert abs(np.sin(angles[0] - angles[1])) > 1e-3  # two scans, two headings
+    assert not np.allclose(turned[0], xyz, atol=1e-3)
+
+
 def test_block_removal_cuts_one_rectangle_of_the_configured_size():
     rng = np.random.default_rng(0)
     xyz = rng.uniform(-1, 1, (20000, 3)).astype(np.float32)

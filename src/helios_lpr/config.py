@@ -135,6 +135,9 @@ class TrainConfig(Section):
     block_scale: list[Annotated[float, Field(ge=0, le=1)]] = Field(
         default_factory=lambda: [0.02, 0.1], min_length=2, max_length=2
     )
+    # per-scan yaw augmentation, uniform in +-scan_yaw_deg (0: off, the paper's recipe); the
+    # batch-wide rotation of MinkLoc3Dv2's augmentation turns anchor and positive together
+    scan_yaw_deg: float = Field(0.0, ge=0, le=180)
     # last.safetensors also mid-epoch, so --resume loses little work
     checkpoint_every_steps: int = Field(50, ge=1)
     # wall-clock budget; ends the epoch at the next step, then stops (0: after one step)

@@ -1,9 +1,10 @@
 """Training augmentations of MinkLoc3Dv2 (NETWORK.md 8), on xyz in benchmark /100 units.
 
-Per scan: jitter, random point removal, translation, block (xy rectangle) removal. Per batch (one
-draw for all scans): a small rotation about z, then a flip of x or y. Unlike the authors' code,
-removed points are dropped rather than moved to (0, 0, 0), which would add a fake voxel at the
-sensor origin (NETWORK.md bug 7).
+Per scan: jitter, random point removal, translation, block (xy rectangle) removal, and (off by
+default, not in MinkLoc3Dv2) a yaw of its own about the sensor. Per batch (one draw for all
+scans): a small rotation about z, then a flip of x or y. Unlike the authors' code, removed points
+are dropped rather than moved to (0, 0, 0), which would add a fake voxel at the sensor origin
+(NETWORK.md bug 7).
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ class AugmentConfig:
     block_aspect: tuple[float, float] = (0.3, 3.3)
     max_rotation_deg: float = 5.0
     flip_probability: float = 0.25
+    # per-scan yaw, uniform in +-scan_yaw_deg about the sensor (0: off). The batch rotation turns
+    # anchor and positive together; this one teaches invariance to the heading of a revisit.
+    scan_yaw_deg: float = 0.0
 
 
 def jitter(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
@@ -58,8 +62,18 @@ def remove_block(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) 
     return xyz[~inside]
 
 
+def rotate_yaw(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """Rotate about the sensor's z axis by an angle uniform in +-scan_yaw_deg."""
+    angle = np.deg2rad(rng.uniform(-cfg.scan_yaw_deg, cfg.scan_yaw_deg))
+    c, s = np.cos(angle), np.sin(angle)
+    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=xyz.dtype)
+    return xyz @ rotation.T
+
+
 def augment_scan(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
     """(N, 3) -> (M, 3), M <= N; never returns an empty scan (falls back to the jittered input)."""
+    if cfg.scan_yaw_deg > 0:  # no draw when off: runs without it keep their random stream
+        xyz = rotate_yaw(xyz, rng, cfg)
     jittered = jitter(xyz, rng, cfg)
     kept = remove_block(remove_random_points(jittered, rng, cfg), rng, cfg)
     if len(kept) == 0:

@@ -137,7 +137,9 @@ class Trainer:
             data.pairs, self.cfg.batch_size, self.cfg.seed, max_batches=self.cfg.steps_per_epoch
         )
         self.loss_fn = build_loss(config.loss)
-        self.augment = AugmentConfig(block_scale=tuple(self.cfg.block_scale))
+        self.augment = AugmentConfig(
+            block_scale=tuple(self.cfg.block_scale), scan_yaw_deg=self.cfg.scan_yaw_deg
+        )
         self.loader = ScanLoader(
             data.scans, self.augment if self.cfg.augment else None, self.cfg.workers
         )
