@@ -62,12 +62,16 @@ def remove_block(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) 
     return xyz[~inside]
 
 
+def z_rotation(angle_rad: float) -> np.ndarray:
+    """(3, 3) rotation about z."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def rotate_yaw(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
     """Rotate about the sensor's z axis by an angle uniform in +-scan_yaw_deg."""
     angle = np.deg2rad(rng.uniform(-cfg.scan_yaw_deg, cfg.scan_yaw_deg))
-    c, s = np.cos(angle), np.sin(angle)
-    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=xyz.dtype)
-    return xyz @ rotation.T
+    return xyz @ z_rotation(angle).astype(xyz.dtype).T
 
 
 def augment_scan(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
@@ -83,9 +87,7 @@ def augment_scan(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) 
 
 def batch_transform(rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
     """One (3, 3) matrix for the whole batch: rotation about z, then flip x (p) else flip y (p)."""
-    angle = np.deg2rad(rng.uniform(-cfg.max_rotation_deg, cfg.max_rotation_deg))
-    c, s = np.cos(angle), np.sin(angle)
-    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    rotation = z_rotation(np.deg2rad(rng.uniform(-cfg.max_rotation_deg, cfg.max_rotation_deg)))
     flip = np.eye(3)
     if rng.random() < cfg.flip_probability:
         flip[0, 0] = -1.0
