@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -106,9 +108,9 @@ def test_scan_yaw_turns_each_scan_on_its_own_and_is_off_by_default():
     xyz = ring_scan()
     off = AugmentConfig(jitter_sigma=0.0, max_remove_fraction=0.0, translate_sigma=0.0,
                         block_probability=0.0)
-    # Off: the same output and the same random stream as before the option existed.
+    # Off (and the other per-scan changes zeroed here): the scan comes back unturned.
     assert np.array_equal(augment_scan(xyz, np.random.default_rng(3), off), xyz)
-    on = AugmentConfig(**{**off.__dict__, "scan_yaw_deg": 180.0})
+    on = dataclasses.replace(off, scan_yaw_deg=180.0)
     rng = np.random.default_rng(3)
     turned = [augment_scan(xyz, rng, on) for _ in range(2)]
     for out in turned:  # a rotation about the sensor: ranges and heights kept
