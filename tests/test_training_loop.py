@@ -227,3 +227,35 @@ def test_attention_lr_scale_gives_the_window_attention_its_own_learning_rate():
     scaled.step()  # no gradients: changes nothing, but keeps torch's step order (no warning)
     scheduler.step()  # the LR steps scale both groups
     assert rest["lr"] == pytest.approx(1e-4) and mixed["lr"] == pytest.approx(1e-5)
+
+
+def test_assignment_lr_scale_gives_only_salads_score_head_and_dustbin_their_own_learning_rate():
+    from helios_lpr.model import build_model
+    from helios_lpr.model.aggregation import SALAD
+    from helios_lpr.model.attention import LocalSphericalAttention
+    from helios_lpr.training.loop import build_optimizer
+
+    torch.manual_seed(0)
+    model = build_model("helios-s")
+    salad = next(m for m in model.modules() if isinstance(m, SALAD))
+    assignment = {id(p) for p in [*salad.score.parameters(), salad.dustbin]}
+    attention = {
+        id(p)
+        for m in model.modules()
+        if isinstance(m, LocalSphericalAttention)
+        for p in m.parameters()
+    }
+    cfg = apply_overrides(
+        HeliosConfig(), ["train.attention_lr_scale=0.1", "train.assignment_lr_scale=0.01"]
+    )
+    rest, mixed, scored = build_optimizer(model, cfg)[0].param_groups
+    assert {id(p) for p in scored["params"]} == assignment
+    assert {id(p) for p in mixed["params"]} == attention
+    # SALAD's feature head is not part of the assignment: it learns at the full rate
+    assert {id(p) for p in salad.cluster_features.parameters()} <= {id(p) for p in rest["params"]}
+    assert (rest["lr"], mixed["lr"], scored["lr"]) == pytest.approx((1e-3, 1e-4, 1e-5))
+    assert sum(len(g["params"]) for g in (rest, mixed, scored)) == len(list(model.parameters()))
+    alone = apply_overrides(HeliosConfig(), ["train.assignment_lr_scale=0.5"])
+    assert [g["lr"] for g in build_optimizer(model, alone)[0].param_groups] == pytest.approx(
+        [1e-3, 5e-4]
+    )

@@ -114,6 +114,9 @@ class TrainConfig(Section):
     lr: float = Field(1e-3, gt=0)
     # LR multiplier of the window-attention parameters (SphereFormer trains them at 0.1x)
     attention_lr_scale: float = Field(1.0, gt=0)
+    # LR multiplier of SALAD's assignment (score head and dustbin): its clusters start as copies of
+    # one mean pooling and separate as it trains (docs/RESULTS.md 8.5)
+    assignment_lr_scale: float = Field(1.0, gt=0)
     weight_decay: float = Field(1e-4, ge=0)
     milestones: list[Annotated[int, Field(ge=1)]] = Field(default_factory=lambda: [40, 70])
     gamma: float = Field(0.1, gt=0)  # LR factor at each milestone

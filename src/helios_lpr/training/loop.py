@@ -82,29 +82,39 @@ def step_seed(*keys: int) -> int:
     return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
 
 
-def parameter_groups(model: nn.Module, lr: float, attention_lr_scale: float) -> list[dict]:
-    """One group, or two when the window-attention parameters get their own LR scale."""
-    if attention_lr_scale == 1.0:
-        return [{"params": list(model.parameters()), "lr": lr}]
+def parameter_groups(
+    model: nn.Module, lr: float, attention_lr_scale: float, assignment_lr_scale: float = 1.0
+) -> list[dict]:
+    """The rest of the model at `lr`, then one group per scaled part that the model has: the
+    window attention (x attention_lr_scale) and SALAD's assignment, its score head and dustbin
+    (x assignment_lr_scale). A scale of 1 adds no group."""
+    from helios_lpr.model.aggregation import SALAD
     from helios_lpr.model.attention import LocalSphericalAttention
 
-    attention = {
-        id(p)
-        for module in model.modules()
-        if isinstance(module, LocalSphericalAttention)
-        for p in module.parameters()
-    }
-    rest = [p for p in model.parameters() if id(p) not in attention]
-    mixed = [p for p in model.parameters() if id(p) in attention]
-    groups = [{"params": rest, "lr": lr}]
-    if mixed:
-        groups.append({"params": mixed, "lr": lr * attention_lr_scale})
+    modules = list(model.modules())
+    attention = [
+        p for m in modules if isinstance(m, LocalSphericalAttention) for p in m.parameters()
+    ]
+    assignment = [
+        p for m in modules if isinstance(m, SALAD) for p in [*m.score.parameters(), m.dustbin]
+    ]
+    scaled = [
+        (scale, {id(p) for p in params})
+        for scale, params in ((attention_lr_scale, attention), (assignment_lr_scale, assignment))
+        if scale != 1.0 and params
+    ]
+    taken = set().union(*(ids for _, ids in scaled))
+    groups = [{"params": [p for p in model.parameters() if id(p) not in taken], "lr": lr}]
+    for scale, ids in scaled:
+        groups.append({"params": [p for p in model.parameters() if id(p) in ids], "lr": lr * scale})
     return groups
 
 
 def build_optimizer(model: nn.Module, config: HeliosConfig) -> tuple[Any, Any]:
     cfg = config.train
-    groups = parameter_groups(model, cfg.lr, cfg.attention_lr_scale)
+    groups = parameter_groups(
+        model, cfg.lr, cfg.attention_lr_scale, cfg.assignment_lr_scale
+    )
     optimizer = torch.optim.Adam(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, cfg.milestones, gamma=cfg.gamma)
     return optimizer, scheduler
