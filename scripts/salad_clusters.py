@@ -1,8 +1,8 @@
 """How far apart are SALAD's clusters, and does the learned assignment help? (docs/RESULTS.md 8.5)
 
-For each checkpoint (or `init:SEED`, the initial weights of a training seed with BN statistics
-estimated on DATA/train, or `shipped`, the packaged simhelipr weights) it prints, over a sample of
-test scans:
+For each checkpoint (or `init:SEED`, HeLiOS-S's initial weights for a training seed with BN
+statistics estimated on DATA/train, or `shipped`, the packaged simhelipr weights) it prints, over a
+sample of test scans:
 - cluster_cos: mean cosine between the m cluster vectors V_k of one scan (1: every cluster is the
   same mean pooling, as at initialisation);
 - assign_entropy: entropy of each voxel's split over the m clusters, / log m (1: uniform);

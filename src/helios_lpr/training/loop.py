@@ -112,9 +112,7 @@ def parameter_groups(
 
 def build_optimizer(model: nn.Module, config: HeliosConfig) -> tuple[Any, Any]:
     cfg = config.train
-    groups = parameter_groups(
-        model, cfg.lr, cfg.attention_lr_scale, cfg.assignment_lr_scale
-    )
+    groups = parameter_groups(model, cfg.lr, cfg.attention_lr_scale, cfg.assignment_lr_scale)
     optimizer = torch.optim.Adam(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, cfg.milestones, gamma=cfg.gamma)
     return optimizer, scheduler
