@@ -46,6 +46,11 @@ def main() -> None:
                         "'model.overrides={\"attention\": \"none\"}' (repeatable)")
     parser.add_argument("--extra-test", type=Path, action="append", default=[],
                         help="another dataset whose test split is also evaluated (repeatable)")
+    parser.add_argument("--train-place", default="auto",
+                        help="a training place evaluated at every validation (train_ar1) and at "
+                        "the end beside the test places; auto = the first; none = off")
+    parser.add_argument("--train-place-stride", type=int, default=1,
+                        help="evaluate every n-th scan of each of its folders (a fixed subsample)")
     args = parser.parse_args()
     names = [d.name for d in args.extra_test]
     if len(set(names)) < len(names):  # the descriptor caches are keyed by the folder name
@@ -72,7 +77,9 @@ def main() -> None:
         training_config(get_preset("demo"), args.model, args.seed),
         [f"train.epochs={args.epochs}", "train.max_minutes=null",
          f"train.milestones={milestones}",
-         f"train.batch_size={args.batch}", f"train.chunk_size={args.batch}", *args.set],
+         f"train.batch_size={args.batch}", f"train.chunk_size={args.batch}",
+         f"train.train_place={'null' if args.train_place == 'none' else args.train_place}",
+         f"train.train_place_stride={args.train_place_stride}", *args.set],
     )
     run = args.out / "run"
     done = run / "done.json"  # holds the training times, so a rerun reports the run's own
@@ -109,6 +116,14 @@ def main() -> None:
         summary[name] = {"test_mean_ar1": mean_ar1(results[name])}
     for name in ("solid", f"{args.model} (untrained)"):
         summary[name]["val_mean_ar1"] = mean_ar1(evaluate_split(name, "val"))
+    train_place = training_place(args.data / "train", config.train.train_place)
+    if train_place is not None:
+        for name in describers:
+            summary[name]["train_place_mean_ar1"] = mean_ar1(evaluate_place(
+                describers[name], args.data / "train", train_place,
+                config.train.train_place_stride, args.out / "descriptors" / "train_place" /
+                name.replace(" ", "_")))
+        summary["train_place"] = train_place
     worlds = {name: [summary[name]["test_mean_ar1"]] for name in describers}
     for data in args.extra_test:
         for name in describers:
@@ -120,16 +135,60 @@ def main() -> None:
     epochs = _rows(run)
     summary["run"] = {"train_wall_s": round(train_s, 1), "train_cpu_s": round(train_cpu_s, 1),
                       "threads": torch.get_num_threads(), "overrides": args.set, "epochs": epochs}
-    plot_training_curves({args.model: run}, args.out / "curves.png",
-                         {"SOLID (val)": summary["solid"]["val_mean_ar1"]})
-    (args.out / "table.md").write_text(table_markdown(results) + "\n\nmean AR@1 over the cells: "
-                                       + ", ".join(f"{k} {v['test_mean_ar1']:.3f}"
-                                                   for k, v in summary.items() if k != "run"))
+    references = {"SOLID (val)": summary["solid"]["val_mean_ar1"]}
+    if train_place is not None:
+        references[f"Scan Context ({train_place})"] = summary["scancontext"][
+            "train_place_mean_ar1"]
+    plot_training_curves({args.model: run}, args.out / "curves.png", references)
+    methods = {k: v for k, v in summary.items() if isinstance(v, dict) and "test_mean_ar1" in v}
+    lines = ", ".join(f"{k} {v['test_mean_ar1']:.3f}" for k, v in methods.items())
+    if train_place is not None:
+        lines += f"\n\nmean AR@1 on the training place {train_place}: " + ", ".join(
+            f"{k} {v['train_place_mean_ar1']:.3f}" for k, v in methods.items())
+    (args.out / "table.md").write_text(table_markdown(results)
+                                       + "\n\nmean AR@1 over the cells: " + lines)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
     print((args.out / "table.md").read_text())
-    print(json.dumps({k: v for k, v in summary.items() if k != "run"}, indent=1))
+    print(json.dumps({k: v for k, v in summary.items() if k not in ("run", "train_place")},
+                     indent=1))
     curves = args.out / "curves.png"
     print(f"training: {train_s:.0f} s wall, {train_cpu_s:.0f} s CPU; curves: {curves}")
+
+
+def training_place(train_root: Path, setting: str | None) -> str | None:
+    """The place ``train.train_place`` names ("auto": the split's first), None when off."""
+    from helios_lpr.io import list_places
+
+    if not setting:
+        return None
+    return list_places(train_root)[0] if setting == "auto" else setting
+
+
+def evaluate_place(describer_retriever, root: Path, place: str, stride: int, cache: Path):
+    """One place of a split (every ``stride``-th scan of each folder), descriptors cached."""
+    from helios_lpr.config import HeliosConfig
+    from helios_lpr.evaluation import evaluate
+    from helios_lpr.evaluation.descriptors import (
+        describe_location,
+        load_descriptors,
+        save_descriptors,
+    )
+    from helios_lpr.io import load_location
+    from helios_lpr.overlap import load_overlap
+    from helios_lpr.training.validation import subsample_place
+
+    describer, retriever = describer_retriever
+    location = load_location(root, place)
+    location, overlap = subsample_place(
+        location, load_overlap(root / f"overlap_{place}.npz", location), stride)
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / f"descriptors_{place}_stride{stride}.npz"
+    if path.exists():
+        desc = load_descriptors(path)
+    else:
+        desc = describe_location(location, describer, progress=False)
+        save_descriptors(path, desc)
+    return evaluate(desc, overlap, location, HeliosConfig().eval, retriever=retriever)
 
 
 def scaled_milestones(epochs: int) -> list[int]:

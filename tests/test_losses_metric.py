@@ -244,3 +244,22 @@ def test_every_configured_kind_builds_and_runs():
         loss, terms = build_loss(LossConfig(kind=kind))(emb, m)
         loss.backward()
         assert torch.isfinite(loss) and isinstance(terms, dict), kind
+
+
+def test_tsap_semi_negative_charges_a_semi_positive_ranked_above_the_positive():
+    # Query 0: positive 1 at distance 0.3, semi-positive 2 at 0.1 (ranked first), negative 3 far.
+    emb = torch.tensor([[0.0, 0.0], [0.3, 0.0], [0.0, 0.1], [5.0, 5.0]])
+    ov = torch.tensor([[1.0, 0.8, 0.3, 0.0], [0.8, 1.0, 0.2, 0.0],
+                       [0.3, 0.2, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    masks = masks_from_overlap(ov, [0, 1, 2, 3])
+    paper = build_loss(LossConfig(kind="tsap"))
+    ours = build_loss(LossConfig(kind="tsap", tsap_semi_negative=True))
+    _, paper_terms = paper(emb, masks)
+    _, our_terms = ours(emb, masks)
+    # The paper's TSAP does not see the semi-positive: query 0's AP is 1 (its one positive
+    # beats the one negative). With the switch, the semi-positive ahead of it halves that AP.
+    assert paper_terms["tsap_ap"] > our_terms["tsap_ap"] + 0.1
+    far = emb.clone()
+    far[2] = torch.tensor([3.0, 0.0])  # the semi-positive behind the positive: no charge
+    assert ours(far, masks)[1]["tsap_ap"] == pytest.approx(paper(far, masks)[1]["tsap_ap"])
+    assert not LossConfig().tsap_semi_negative  # the paper's loss stays the default

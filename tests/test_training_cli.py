@@ -64,3 +64,34 @@ def test_train_cli_errors_are_clear(tmp_path):
     result = CliRunner().invoke(app, ["train", "--data", str(tmp_path), "--out", str(tmp_path),
                                       "--set", "train.epochz=3"])
     assert result.exit_code != 0 and "unknown key" in result.output
+
+
+def test_train_reports_training_place_ar1_and_warns_when_the_batch_exceeds_the_split(
+        dataset, tmp_path, monkeypatch, caplog):
+    monkeypatch.setitem(registry.MODELS, "tiny-test", lambda **kw: TinyPointNet(**kw))
+    run = tmp_path / "run"
+    args = ["train", "--data", str(dataset), "--model", "tiny-test", "--epochs", "1",
+            "--out", str(run), "--no-progress", "--batch", "4096",
+            "--set", "train.chunk_size=64", "--set", "overlap.workers=1",
+            "--set", "train.train_place=auto", "--set", "train.val_before=true"]
+    with caplog.at_level("WARNING", logger="helios_lpr.training.loop"):
+        result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "train.batch_size 4096 exceeds the" in caplog.text and "--batch" in caplog.text
+    _, cfg, _ = read_checkpoint(run / "last.safetensors")
+    assert cfg.train.batch_size == 4096
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [r["epoch"] for r in rows] == ["0", "1"]
+    for row in rows:  # the untrained network and every validation: both places' AR@1
+        assert 0.0 <= float(row["train_ar1"]) <= 1.0 and 0.0 <= float(row["val_ar1"]) <= 1.0
+
+
+def test_train_place_names_the_places_of_the_split_when_it_is_not_one(dataset, tmp_path,
+                                                                       monkeypatch):
+    monkeypatch.setitem(registry.MODELS, "tiny-test", lambda **kw: TinyPointNet(**kw))
+    result = CliRunner().invoke(app, [
+        "train", "--data", str(dataset), "--model", "tiny-test", "--epochs", "1",
+        "--out", str(tmp_path / "run"), "--no-progress", "--batch", "16",
+        "--set", "overlap.workers=1", "--set", "train.train_place=Nowhere"])
+    assert result.exit_code != 0 and "no place Nowhere" in result.output
+    assert "Lane" in result.output

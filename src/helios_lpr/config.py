@@ -101,6 +101,10 @@ class LossConfig(Section):
     weights: Literal["code", "paper"] = "code"  # code: 0.8/0.1/0.1, paper: 1/0.1/0.1
     tsap_tau: float = Field(0.01, gt=0)  # sigmoid temperature of the smoothed AP
     tsap_positives: int = Field(4, ge=1)
+    # rank positives above semi-positives too: semi-positives join TSAP's negatives (R_all). The
+    # paper's TSAP leaves them out of both sums, while the evaluation counts a semi-positive top-1
+    # as wrong (docs/RESULTS.md 9). Off: the paper's loss.
+    tsap_semi_negative: bool = False
     # m1; also the fixed margin of the triplet_ps / triplet_both ablations
     margin_ps: float = Field(0.02, ge=0)
     # m2; also the fixed margin of the triplet_sn / triplet_both ablations
@@ -127,6 +131,12 @@ class TrainConfig(Section):
     steps_per_epoch: int | None = Field(None, ge=1)
     val_before: bool = False  # validate the untrained network first: metrics.csv row "epoch 0"
     val_batch_size: int = Field(64, ge=1)
+    # a training place also evaluated at every validation (Table I cells of that place of the
+    # training split, as `train_ar1`): does the network fit what it trains on? "auto" = the first
+    # place of the split; null = off
+    train_place: str | None = None
+    # evaluate every n-th scan of each of that place's folders (1 = all; a fixed subsample)
+    train_place_stride: int = Field(1, ge=1)
     seed: int = Field(0, ge=0)
     workers: int = Field(0, ge=0)  # DataLoader worker processes; 0 = load in the main process
     device: str = "auto"  # auto | cpu | cuda | cuda:N (helios_lpr.devices.resolve_device)

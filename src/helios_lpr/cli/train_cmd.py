@@ -21,6 +21,13 @@ def train_cmd(
     out: Path | None = typer.Option(None, "--out", help="Run folder to create (RUN)."),
     model: str | None = typer.Option(None, "--model", help="Model name, e.g. helios-s, helios."),
     epochs: int | None = typer.Option(None, "--epochs", help="Number of epochs (train.epochs)."),
+    batch: int | None = typer.Option(
+        None,
+        "--batch",
+        min=2,
+        help="Scans per optimiser step (train.batch_size; default the paper's 2048, which on a "
+        "CPU takes minutes a step: 32 trains there).",
+    ),
     max_minutes: float | None = typer.Option(
         None,
         "--max-minutes",
@@ -52,7 +59,9 @@ def train_cmd(
 
     Examples:\n
       helios train --data data --model helios-s --epochs 80 --out runs/helios-s\n
-      helios train --data data --out runs/quick --max-minutes 5 --set train.batch_size=256\n
+      helios train --data data --out runs/quick --max-minutes 5 --batch 256\n
+      helios train --data data --out runs/cpu --batch 32 --set train.train_place=auto
+      (on a CPU; also reports AR@1 on the first training place, train_ar1)\n
       helios train --data data --out runs/steps --set train.max_steps=500   (load-independent)\n
       helios train --data data --out runs/ablation --set loss.kind=triplet_both\n
       helios train --resume runs/helios-s --epochs 100\n
@@ -68,6 +77,8 @@ def train_cmd(
         overrides.append(f"model.name={model}")
     if epochs is not None:
         overrides.append(f"train.epochs={epochs}")
+    if batch is not None:
+        overrides.append(f"train.batch_size={batch}")
     if max_minutes is not None:
         overrides.append(f"train.max_minutes={max_minutes}")
     if device is not None:

@@ -114,6 +114,7 @@ class CombinedLoss:
         margin_ps: float = 0.02,
         margin_sn: float = 0.19,
         beta: float = math.e - 1.0,
+        semi_negative: bool = False,
     ) -> None:
         for name, kind in (("ps", ps), ("sn", sn)):
             if kind not in (None, "guided", "fixed", "tsap"):
@@ -123,6 +124,7 @@ class CombinedLoss:
         self.ps, self.sn, self.weights = ps, sn, weights
         self.tau, self.positives, self.beta = tau, positives, beta
         self.margins = {"ps": margin_ps, "sn": margin_sn}
+        self.semi_negative = semi_negative
 
     def _term(
         self, embeddings: torch.Tensor, masks: BatchMasks, pair: Pair, kind: str
@@ -140,8 +142,11 @@ class CombinedLoss:
         self, embeddings: torch.Tensor, masks: BatchMasks
     ) -> tuple[torch.Tensor, dict[str, float]]:
         embeddings = embeddings.float()  # losses in fp32 even under autocast
+        # semi_negative: a semi-positive ranked above a positive costs AP, as it costs the
+        # evaluation's recall (there a top-1 with overlap <= 0.5 is wrong)
+        negative = masks.negative | masks.semi if self.semi_negative else masks.negative
         tsap, stats = truncated_smooth_ap(
-            embeddings, masks.positive, masks.negative, self.tau, self.positives
+            embeddings, masks.positive, negative, self.tau, self.positives
         )
         total = self.weights[0] * tsap
         terms = {"tsap": float(tsap.detach()), "tsap_ap": stats["ap"]}
@@ -174,6 +179,7 @@ class _ConfiguredLoss(CombinedLoss):
             margin_ps=cfg.margin_ps,
             margin_sn=cfg.margin_sn,
             beta=cfg.overlap_beta,
+            semi_negative=cfg.tsap_semi_negative,
         )
 
 

@@ -10,6 +10,7 @@ how the batch is split across ranks.
 from __future__ import annotations
 
 import csv
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,6 +31,10 @@ from helios_lpr.training.prefetch import ScanLoader
 from helios_lpr.training.sampler import PairBatchSampler
 
 Validator = Callable[[nn.Module], dict[str, float]]  # model -> {"val_ar1": ...}
+
+log = logging.getLogger(__name__)
+# a run whose first step predicts more than this many hours gets a warning with the numbers
+LONG_RUN_HOURS = 24.0
 
 
 class PairData(Protocol):
@@ -144,6 +149,7 @@ class Trainer:
         self.sampler = PairBatchSampler(
             data.pairs, self.cfg.batch_size, self.cfg.seed, max_batches=self.cfg.steps_per_epoch
         )
+        warn_batch_exceeds_split(self.cfg.batch_size, int(np.sum(data.pairs.has_positive)))
         self.loss_fn = build_loss(config.loss)
         self.augment = AugmentConfig(
             block_scale=tuple(self.cfg.block_scale), scan_yaw_deg=self.cfg.scan_yaw_deg
@@ -313,6 +319,7 @@ class Trainer:
         if self.cfg.val_before and self.state.global_step == 0 and not self.state.epoch_rows:
             self._validate_untrained()
         start = time.monotonic()
+        first_step = self.state.global_step  # this invocation's first step is timed
         stop = self._steps_spent()
         while self.sampler.epoch < self.cfg.epochs and not stop:
             epoch_start = time.monotonic()
@@ -324,7 +331,10 @@ class Trainer:
                 desc=f"epoch {self.sampler.epoch + 1}/{self.cfg.epochs}",
             )
             for batch in self.sampler:
+                step_start = time.monotonic()
                 terms = self.train_step(batch)
+                if self.state.global_step == first_step:
+                    self._warn_if_long(time.monotonic() - step_start)
                 self._record_step(terms)
                 bar.update(1)
                 bar.set_postfix(loss=f"{terms['loss']:.4f}")
@@ -353,6 +363,24 @@ class Trainer:
             plot_training_curves(self.run_dir, self.run_dir / "curves.png")
         return list(self.state.epoch_rows or [])
 
+    def planned_steps(self) -> int:
+        """Optimiser steps this run will take, about: epochs x this epoch's batches, capped by
+        max_steps (epochs differ by a batch or so)."""
+        total = len(self.sampler) * self.cfg.epochs
+        return min(total, self.cfg.max_steps) if self.cfg.max_steps is not None else total
+
+    def _warn_if_long(self, step_s: float) -> None:
+        if not self.dist.is_main:
+            return
+        hours = step_s * (self.planned_steps() - self.state.global_step) / 3600.0
+        if hours > LONG_RUN_HOURS and self.cfg.max_minutes is None:
+            log.warning(
+                "train: the first step took %.0f s on %s (batch %d); the %d planned steps would "
+                "take about %.0f h. Give a smaller --batch (e.g. 32 on a CPU), "
+                "--set train.max_steps=N or --max-minutes M",
+                step_s, self.device, self.cfg.batch_size, self.planned_steps(), hours,
+            )
+
     def _steps_spent(self) -> bool:
         return self.cfg.max_steps is not None and self.state.global_step >= self.cfg.max_steps
 
@@ -367,6 +395,16 @@ class Trainer:
         if self.state.step_rows is None:
             self.state.step_rows = []
         self.state.step_rows.append(row)
+
+
+def warn_batch_exceeds_split(batch_size: int, anchors: int) -> None:
+    """The paper's batch of 2048 on a small split: one step per epoch over the whole split."""
+    if batch_size > anchors:
+        log.warning(
+            "train.batch_size %d exceeds the %d training scans with a positive: every epoch is one "
+            "step over the whole split (at most %d scans a batch). Give --batch (e.g. 32 on a CPU) "
+            "for more than one step per epoch", batch_size, anchors, anchors,
+        )
 
 
 def train(
@@ -385,7 +423,11 @@ def train(
     from helios_lpr.model import build_model
     from helios_lpr.overlap.release import cache_release_pairs, release_cache_path, split_dirs
     from helios_lpr.training.dataset import ScanStore, cache_overlaps, cache_tuples, tuples_path
-    from helios_lpr.training.validation import SplitValidator
+    from helios_lpr.training.validation import (
+        SplitValidator,
+        Validators,
+        training_place_validator,
+    )
 
     root = Path(data_root)
     train_root, val_root = split_dirs(root)  # train/ + val/, or the release's training/ + ...
@@ -403,6 +445,8 @@ def train(
             cache_tuples(train_root, config, progress)
         if has_val:
             cache_overlaps(val_root, config, progress)
+        if validate and config.train.train_place and release is None:
+            cache_overlaps(train_root, config, progress)  # train_ar1 reads the place's matrix
     distributed.barrier()
     from helios_lpr.overlap.mining import PairIndex
 
@@ -412,7 +456,13 @@ def train(
         else tuples_path(train_root, config.mining)
     )
     scans = ScanStore(train_root, pairs.scan_paths, config.data.scale_m)
-    validator = SplitValidator(val_root, config, device) if has_val and info.is_main else None
+    validator = None
+    if info.is_main:  # the train_ar1 place's overlap matrix was cached with the tuples
+        checks = [SplitValidator(val_root, config, device)] if has_val else []
+        if validate:
+            checks.append(training_place_validator(train_root, config, device))
+        checks = [c for c in checks if c is not None]
+        validator = Validators(checks) if checks else None
     torch.manual_seed(config.train.seed)  # weight initialisation
     model = build_model(config.model.name, **config.model.overrides)
     apply_conv_backend(model, config.model.conv_backend, device)

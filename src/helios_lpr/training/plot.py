@@ -1,4 +1,5 @@
-"""Training curves of a run folder: loss per step and validation AR@1 per epoch, as one PNG."""
+"""Training curves of a run folder: loss per step and validation (and training-place) AR@1 per
+epoch, as one PNG."""
 
 from __future__ import annotations
 
@@ -63,11 +64,12 @@ def plot_training_curves(
                     line, = ax_loss.plot(step, values, lw=0.6, alpha=0.35)
                     ax_loss.plot(step, _running_mean(values, SMOOTH_STEPS), lw=1.6,
                                  color=line.get_color(), label=f"{prefix}{term}")
-        val = [r for r in epochs if r.get("val_ar1") not in (None, "")]
-        if val:
-            # x = optimiser steps done at the end of each epoch, so both panels share an axis
-            done = np.cumsum(_column(epochs, "steps"))[[epochs.index(r) for r in val]]
-            ax_val.plot(done, _column(val, "val_ar1"), "o-", label=f"{prefix}val AR@1")
+        for key, marker, name in (("val_ar1", "o-", "val"), ("train_ar1", "s--", "training place")):
+            val = [r for r in epochs if r.get(key) not in (None, "")]
+            if val:
+                # x = optimiser steps done at the end of each epoch, so both panels share an axis
+                done = np.cumsum(_column(epochs, "steps"))[[epochs.index(r) for r in val]]
+                ax_val.plot(done, _column(val, key), marker, label=f"{prefix}{name} AR@1")
     for name, value in (reference_ar1 or {}).items():
         ax_val.axhline(value, ls="--", lw=1.0, color="grey")
         ax_val.annotate(name, (0.01, value), xycoords=("axes fraction", "data"), fontsize=8,
@@ -75,7 +77,7 @@ def plot_training_curves(
     ax_loss.set(xlabel="optimiser step", ylabel="training loss",
                 title=f"loss per step (thick: mean of {SMOOTH_STEPS})")
     ax_val.set(xlabel="optimiser step (end of epoch)", ylabel="AR@1",
-               title="validation AR@1 (overlap > 0.5)")
+               title="AR@1 (overlap > 0.5)")
     for ax in (ax_loss, ax_val):
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:

@@ -42,10 +42,51 @@ def embed(
     return np.concatenate(out) if out else np.zeros((0, dim), np.float32)
 
 
-class SplitValidator:
-    """`validator(model) -> {"val_ar1": ...}` over every place of a split (scans loaded once)."""
+def subsample_place(location: Any, overlap: Any, stride: int) -> tuple[Any, Any]:
+    """Every ``stride``-th scan of each folder of a place: (Location, OverlapMatrix) restricted to
+    those rows and columns, in the same global order (a fixed subsample, the same every time)."""
+    from dataclasses import replace
 
-    def __init__(self, split_root: str | Path, config: Any, device: torch.device) -> None:
+    from helios_lpr.overlap.matrix import OverlapMatrix
+    from helios_lpr.types import Location
+
+    if stride == 1:
+        return location, overlap
+    keep, sequences = [], []
+    for seq, start in zip(location.sequences, location.offsets[:-1], strict=True):
+        rows = np.arange(0, len(seq), stride)
+        keep.append(start + rows)
+        sequences.append(replace(
+            seq,
+            scan_paths=[seq.scan_paths[i] for i in rows],
+            timestamps_ns=seq.timestamps_ns[rows],
+            positions_m=seq.positions_m[rows],
+            poses=None if seq.poses is None else seq.poses[rows],
+        ))
+    idx = np.concatenate(keep)
+    sub = Location(location.place, sequences)
+    matrix = overlap.matrix[idx][:, idx]
+    return sub, OverlapMatrix(matrix, sub.names, [len(s) for s in sequences], overlap.place,
+                              overlap.voxel_m, overlap.tau_m, overlap.gate_m)
+
+
+class SplitValidator:
+    """`validator(model) -> {key: mean AR@1}` over the places of a split (scans loaded once).
+
+    ``places``: only these places (default: all); ``stride``: every n-th scan of each folder;
+    ``key``: the metric's name (``val_ar1`` for the validation split, ``train_ar1`` for a training
+    place).
+    """
+
+    def __init__(
+        self,
+        split_root: str | Path,
+        config: Any,
+        device: torch.device,
+        places: list[str] | None = None,
+        stride: int = 1,
+        key: str = "val_ar1",
+    ) -> None:
         from helios_lpr.io import list_places, load_location
         from helios_lpr.overlap import load_overlap
         from helios_lpr.training.dataset import ScanStore
@@ -53,10 +94,16 @@ class SplitValidator:
         self.root = Path(split_root)
         self.config = config
         self.device = device
+        self.key = key
+        available = list_places(self.root)
+        unknown = sorted(set(places or []) - set(available))
+        if unknown:
+            raise ValueError(f"{self.root}: no place {', '.join(unknown)}; places: {available}")
         self.places = []
-        for place in list_places(self.root):
+        for place in places or available:
             location = load_location(self.root, place)
             overlap = load_overlap(self.root / f"overlap_{place}.npz", location)
+            location, overlap = subsample_place(location, overlap, stride)
             scans = {}
             for seq in location.sequences:
                 store = ScanStore(Path(), [str(p) for p in seq.scan_paths], config.data.scale_m)
@@ -74,4 +121,37 @@ class SplitValidator:
             desc = {name: embed(model, s, batch, self.device) for name, s in scans.items()}
             result = evaluate(desc, overlap, location, self.config.eval)
             values.append(mean_ar1(result))
-        return {"val_ar1": float(np.mean(values))}
+        return {self.key: float(np.mean(values))}
+
+
+class Validators:
+    """Several validators as one: their metrics merged into one row."""
+
+    def __init__(self, validators: list[Any]) -> None:
+        self.validators = validators
+
+    def __call__(self, model: nn.Module) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for validator in self.validators:
+            out.update(validator(model))
+        return out
+
+
+def training_place_validator(
+    train_root: str | Path, config: Any, device: torch.device
+) -> SplitValidator | None:
+    """``train.train_place`` (a place of the training split, or "auto" = its first) as a
+    ``train_ar1`` validator; None when it is off."""
+    from helios_lpr.io import list_places
+
+    place = config.train.train_place
+    if not place:
+        return None
+    if place == "auto":
+        places = list_places(train_root)
+        if not places:
+            raise ValueError(f"{train_root}: training split has no places")
+        place = places[0]
+    return SplitValidator(
+        train_root, config, device, [place], config.train.train_place_stride, "train_ar1"
+    )
