@@ -142,14 +142,14 @@ def test_prepare_resumes_after_a_failure_and_skips_finished_folders(
     raw_tree, tmp_path, monkeypatch
 ):
     out = tmp_path / "out"
-    real_scan = prepare_module.prepare_scan
+    real_points = prepare_module.prepare_points
 
-    def failing(path, source, stamp_ns, options):
+    def failing(points, times_s, source, *args):
         if source.folder_name == "Town02-Avia":
             raise RuntimeError("killed")
-        return real_scan(path, source, stamp_ns, options)
+        return real_points(points, times_s, source, *args)
 
-    monkeypatch.setattr(prepare_module, "prepare_scan", failing)
+    monkeypatch.setattr(prepare_module, "prepare_points", failing)
     with pytest.raises(RuntimeError, match="killed"):
         prepare(raw_tree, out, progress=False)
     assert (out / "Town01-Avia" / MARKER).is_file()
@@ -157,7 +157,7 @@ def test_prepare_resumes_after_a_failure_and_skips_finished_folders(
     assert not any((out / ".partial").iterdir())
     first = (out / "Town01-Avia" / "trajectory.csv").stat().st_mtime_ns
 
-    monkeypatch.setattr(prepare_module, "prepare_scan", real_scan)
+    monkeypatch.setattr(prepare_module, "prepare_points", real_points)
     reports = prepare(raw_tree, out, progress=False)
     assert [r.skipped for r in reports] == [True, False]
     assert (out / "Town01-Avia" / "trajectory.csv").stat().st_mtime_ns == first

@@ -15,6 +15,8 @@ are numbered in sorted order (`NCLT01` = the earliest); the date is kept in each
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +25,14 @@ import numpy as np
 from helios_lpr.preparation.undistort import Trajectory
 
 DATASETS = ("helipr", "mulran", "nclt")
+# firing time of each record after the frame stamp: field and its scale to seconds
+_TIME_FIELDS = {
+    "ouster": ("t", 1e-9),
+    "velodyne": ("time", 1.0),
+    "avia": ("offset_time", 1e-9),
+    "aeva25": ("time_offset_ns", 1e-9),
+    "aeva29": ("time_offset_ns", 1e-9),
+}
 # MulRan Ouster -> base (PROTOCOL.md 3): translation (m) and yaw (deg), mounted backwards
 MULRAN_OUSTER_IN_BASE = ((1.7042, -0.021, 1.8047), (0.0, 0.0, 179.67))
 # NCLT Velodyne -> body: translation (m) and roll, pitch, yaw (deg)
@@ -47,6 +57,39 @@ class RawSource:
     trajectory: Trajectory
     timed: bool
     livox: bool
+    note: str = ""  # said once in the report (e.g. an unknown sensor's generic preprocessing)
+
+    @property
+    def origin(self) -> str:
+        """Where the scans come from (prepare.json `source`, error messages)."""
+        return str(self.scan_paths[0].parent)
+
+    def read_timed(
+        self, indices: Sequence[int]
+    ) -> Iterator[tuple[np.ndarray, np.ndarray | None, str]]:
+        """(points, firing times s or None, file name) of the scans at `indices`, in that order."""
+        for i in indices:
+            path = self.scan_paths[i]
+            yield (*read_timed_points(path, self.fmt), str(path))
+
+    def fingerprint(self) -> dict:
+        """What the output depends on in the source: scan names and sizes, the poses (hashes)."""
+        sizes = [p.stat().st_size for p in self.scan_paths]
+        names = "\n".join(p.name for p in self.scan_paths)
+        return {
+            "scans": len(self.scan_paths),
+            "names_sha256": hashlib.sha256(names.encode()).hexdigest(),
+            "bytes": int(sum(sizes)),
+            "sizes_sha256": hashlib.sha256(np.array(sizes, np.int64).tobytes()).hexdigest(),
+            "poses_sha256": trajectory_hash(self.trajectory),
+        }
+
+
+def trajectory_hash(trajectory: Trajectory) -> str:
+    """sha256 of the pose stamps and values (a moved or re-timed ground truth changes it)."""
+    digest = hashlib.sha256(np.ascontiguousarray(trajectory.stamps_ns, np.int64).tobytes())
+    digest.update(np.ascontiguousarray(trajectory.poses, np.float64).tobytes())
+    return digest.hexdigest()
 
 
 def discover(
@@ -243,3 +286,20 @@ def _pose(translation_m: tuple[float, ...], rpy_deg: tuple[float, ...]) -> np.nd
     pose[:3, :3] = Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix()
     pose[:3, 3] = translation_m
     return pose
+
+
+def read_timed_points(path: Path, fmt: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N, 4) float32 points as `io.load_scan` returns them and (N,) firing times in s after the
+    stamp (None for layouts without times). Records with NaN/inf are dropped from both."""
+    from helios_lpr.io.records import load_records, resolve_format
+    from helios_lpr.io.scans import finite_rows, records_to_points
+
+    layout = resolve_format(path, fmt)
+    records = load_records(path, layout)
+    points = records_to_points(records, layout)
+    if layout not in _TIME_FIELDS:
+        return np.compress(finite_rows(points), points, axis=0), None
+    field, scale = _TIME_FIELDS[layout]
+    times = records[field].astype(np.float64) * scale
+    keep = finite_rows(points) & np.isfinite(times)
+    return points[keep], times[keep]
