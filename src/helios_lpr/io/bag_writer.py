@@ -35,6 +35,7 @@ class BagWriter:
         from rosbags.rosbag2 import StoragePlugin
         from rosbags.rosbag2 import Writer as Writer2
 
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.ros2:
             plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
             self.writer = Writer2(self.path, version=9, storage_plugin=plugin)

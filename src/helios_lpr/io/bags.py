@@ -50,6 +50,7 @@ uint8 lidar_id
 uint8[3] rsvd
 {package}/CustomPoint[] points
 """
+TF_MESSAGE_MSG = "geometry_msgs/TransformStamped[] transforms\n"  # absent from rosbags' Noetic
 
 
 class BagError(ScanFormatError):
@@ -90,7 +91,8 @@ def bag_paths(path: str | Path) -> list[Path]:
 
 
 def typestore_for(ros2: bool):
-    """The default message types (ROS 2 Humble or ROS 1 Noetic) plus the Livox CustomMsg types."""
+    """The default message types (ROS 2 Humble or ROS 1 Noetic) plus Livox CustomMsg and (ROS 1)
+    tf2_msgs/TFMessage."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
@@ -99,6 +101,8 @@ def typestore_for(ros2: bool):
         types.update(get_types_from_msg(LIVOX_POINT_MSG, f"{package}/msg/CustomPoint"))
         text = LIVOX_CUSTOM_MSG.format(package=package)
         types.update(get_types_from_msg(text, f"{package}/msg/CustomMsg"))
+    if "tf2_msgs/msg/TFMessage" not in store.types:
+        types.update(get_types_from_msg(TF_MESSAGE_MSG, "tf2_msgs/msg/TFMessage"))
     store.register(types)
     return store
 

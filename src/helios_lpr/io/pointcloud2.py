@@ -11,14 +11,14 @@ on field names, most specific first):
 
 | driver | identifying fields | time field, unit | intensity |
 |---|---|---|---|
-| aeva (HeLiPR File Player) | velocity, time_offset_ns | time_offset_ns, ns after stamp | reflectivity |
+| aeva (HeLiPR File Player) | velocity, time_offset_ns | time_offset_ns, ns after | reflectivity |
 | ouster (ouster-ros original) | t, ambient | t (u32), ns after stamp | intensity |
 | ouster-native (ouster-ros native) | t, signal | t (u32), ns after stamp | signal |
-| livox2 (livox_ros_driver2 PointCloud2) | tag, line, timestamp | timestamp (f64), absolute ns | intensity |
+| livox2 (livox_ros_driver2 cloud) | tag, line, timestamp | timestamp f64, absolute ns | intensity |
 | velodyne (velodyne_pointcloud XYZIRT) | ring, time | time (f32), s after stamp | intensity |
 | nebula (Autoware nebula) | time_stamp | time_stamp (u32), ns after stamp | intensity |
 | hesai-robosense (XYZIRT) | ring, timestamp | timestamp (f64), absolute s | intensity |
-| livox (livox_ros_driver CustomMsg) | (message type) | timebase + offset_time, abs. ns | reflectivity |
+| livox (livox_ros_driver CustomMsg) | (message type) | timebase + offset_time ns | reflectivity |
 | generic | x, y, z | none (not undistorted) | intensity, signal, reflectivity |
 
 Times are returned in seconds after the message stamp; intensities as the scan readers scale raw

@@ -68,6 +68,15 @@ RECORD_DTYPES: dict[str, np.dtype] = {
     "nclt": np.dtype([("x", _U2), ("y", _U2), ("z", _U2), ("intensity", _U1), ("laser_id", _U1)]),
 }
 
+# firing time of each record after the frame stamp: field and its scale to seconds
+TIME_FIELDS = {
+    "ouster": ("t", 1e-9),
+    "velodyne": ("time", 1.0),
+    "avia": ("offset_time", 1e-9),
+    "aeva25": ("time_offset_ns", 1e-9),
+    "aeva29": ("time_offset_ns", 1e-9),
+}
+
 ALIASES = {
     # The names of the public contract (CONTRACT.md): raw HeLiPR records per sensor.
     "helipr-ouster": "ouster",

@@ -25,14 +25,6 @@ import numpy as np
 from helios_lpr.preparation.undistort import Trajectory
 
 DATASETS = ("helipr", "mulran", "nclt")
-# firing time of each record after the frame stamp: field and its scale to seconds
-_TIME_FIELDS = {
-    "ouster": ("t", 1e-9),
-    "velodyne": ("time", 1.0),
-    "avia": ("offset_time", 1e-9),
-    "aeva25": ("time_offset_ns", 1e-9),
-    "aeva29": ("time_offset_ns", 1e-9),
-}
 # MulRan Ouster -> base (PROTOCOL.md 3): translation (m) and yaw (deg), mounted backwards
 MULRAN_OUSTER_IN_BASE = ((1.7042, -0.021, 1.8047), (0.0, 0.0, 179.67))
 # NCLT Velodyne -> body: translation (m) and roll, pitch, yaw (deg)
@@ -291,15 +283,15 @@ def _pose(translation_m: tuple[float, ...], rpy_deg: tuple[float, ...]) -> np.nd
 def read_timed_points(path: Path, fmt: str) -> tuple[np.ndarray, np.ndarray | None]:
     """(N, 4) float32 points as `io.load_scan` returns them and (N,) firing times in s after the
     stamp (None for layouts without times). Records with NaN/inf are dropped from both."""
-    from helios_lpr.io.records import load_records, resolve_format
+    from helios_lpr.io.records import TIME_FIELDS, load_records, resolve_format
     from helios_lpr.io.scans import finite_rows, records_to_points
 
     layout = resolve_format(path, fmt)
     records = load_records(path, layout)
     points = records_to_points(records, layout)
-    if layout not in _TIME_FIELDS:
+    if layout not in TIME_FIELDS:
         return np.compress(finite_rows(points), points, axis=0), None
-    field, scale = _TIME_FIELDS[layout]
+    field, scale = TIME_FIELDS[layout]
     times = records[field].astype(np.float64) * scale
     keep = finite_rows(points) & np.isfinite(times)
     return points[keep], times[keep]
