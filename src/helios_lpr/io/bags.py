@@ -90,6 +90,15 @@ def bag_paths(path: str | Path) -> list[Path]:
     raise BagError(f"{path}: a folder without metadata.yaml, .bag files or one .db3/.mcap file")
 
 
+def is_bag(path: str | Path) -> bool:
+    """`path` is something `bag_paths` opens (no error raised)."""
+    try:
+        bag_paths(path)
+    except BagError:
+        return False
+    return True
+
+
 def typestore_for(ros2: bool):
     """The default message types (ROS 2 Humble or ROS 1 Noetic) plus Livox CustomMsg and (ROS 1)
     tf2_msgs/TFMessage."""

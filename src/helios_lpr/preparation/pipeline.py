@@ -41,6 +41,7 @@ PARTIAL = ".partial"
 FORMAT_VERSION = 2  # 2: prepare.json records `source_fingerprint`
 SWEEP_TOLERANCE = 1.5  # firing times within this many scan periods of the stamp
 MIN_PERIOD_S = 0.05
+MIN_POINTS = 8
 
 
 class ScanSource(Protocol):
@@ -74,6 +75,19 @@ class PrepareOptions:
     undistort: bool = True
     seed: int = 0
     voxel_search: str = "bisect"
+
+    def __post_init__(self) -> None:
+        import math
+
+        if not (math.isfinite(self.keyframe_m) and self.keyframe_m >= 0):
+            raise ValueError(f"--keyframe-m must be a finite number >= 0, got {self.keyframe_m}")
+        if not (math.isfinite(self.max_range_m) and self.max_range_m > 0):
+            raise ValueError(f"--max-range-m must be a finite number > 0, got {self.max_range_m}")
+        if self.n_points < MIN_POINTS:
+            # a cloud around the sensor spans 8 octants: no voxel size gives fewer than 8 voxels
+            raise ValueError(f"--points must be >= {MIN_POINTS}, got {self.n_points}")
+        if self.voxel_search not in ("bisect", "linear"):
+            raise ValueError(f"--voxel-search must be bisect or linear, got {self.voxel_search!r}")
 
 
 @dataclass

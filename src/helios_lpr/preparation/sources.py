@@ -100,6 +100,12 @@ def discover(
         raise ValueError(f"unknown raw dataset {dataset!r}; known: {', '.join(DATASETS)}")
     found = sorted(finders[dataset](raw), key=lambda s: s.folder_name)
     if sensors:
+        unknown = sorted(set(sensors) - set(_known_sensors(dataset)))
+        if unknown:
+            raise ValueError(
+                f"unknown sensor {', '.join(unknown)} for {dataset}; known: "
+                f"{', '.join(_known_sensors(dataset))}"
+            )
         found = [s for s in found if s.sensor in sensors]
     if not found:
         wanted = f" for sensors {', '.join(sensors)}" if sensors else ""
@@ -107,6 +113,12 @@ def discover(
             f"{raw}: no {dataset} raw sequences{wanted} (layouts: see `helios prepare --help`)"
         )
     return found
+
+
+def _known_sensors(dataset: str) -> tuple[str, ...]:
+    from helios_lpr.sensors.extrinsics import HELIPR_SENSORS
+
+    return {"helipr": HELIPR_SENSORS, "mulran": ("OS1",), "nclt": ("HDL32",)}[dataset]
 
 
 def _sequence_dirs(raw: Path, has) -> list[Path]:
@@ -138,7 +150,13 @@ def _stamped_scans(folder: Path, scale_ns: int = 1) -> tuple[list[Path], np.ndar
     odd = [p.name for p in paths if not p.stem.isdigit()]
     if odd:
         raise ValueError(f"{folder}: {len(odd)} scan names are not integer stamps ({odd[:3]})")
-    stamps = np.array([int(p.stem) * scale_ns for p in paths], np.int64)
+    values = [int(p.stem) * scale_ns for p in paths]
+    too_big = [p.name for p, v in zip(paths, values, strict=True) if v >= 2**63]
+    if too_big:
+        raise ValueError(
+            f"{folder}: scan name {too_big[0]} is not a stamp that fits 64-bit nanoseconds"
+        )
+    stamps = np.array(values, np.int64)
     order = np.argsort(stamps, kind="stable")
     return [paths[i] for i in order], stamps[order]
 
