@@ -115,7 +115,9 @@ def test_the_field_table_decides_offsets_endianness_and_row_padding():
     for r in range(2):
         for c in range(3):
             data[r, c * step : c * step + 12] = np.frombuffer(values[r, c].tobytes(), np.uint8)
-    fields = [SimpleNamespace(name=a, offset=4 * i, datatype=7, count=1) for i, a in enumerate("xyz")]
+    fields = [
+        SimpleNamespace(name=a, offset=4 * i, datatype=7, count=1) for i, a in enumerate("xyz")
+    ]
     message = SimpleNamespace(
         fields=fields, point_step=step, row_step=row_step, width=3, height=2,
         is_bigendian=True, data=data.reshape(-1),
