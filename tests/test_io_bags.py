@@ -10,15 +10,15 @@ import pytest
 
 pytest.importorskip("rosbags")
 
-from helios_lpr.io.bag_export import LIVOX_CUSTOM, driver_records  # noqa: E402
+from _bag_helpers import STAMP_NS, raw_records, write_cloud  # noqa: E402
+from helios_lpr.io.bag_export import LIVOX_CUSTOM  # noqa: E402
 from helios_lpr.io.bag_writer import BagWriter  # noqa: E402
 from helios_lpr.io.bags import BagError, open_bag  # noqa: E402
 from helios_lpr.io.errors import ScanFormatError  # noqa: E402
 from helios_lpr.io.pointcloud2 import cloud_records  # noqa: E402
-from helios_lpr.io.records import RECORD_DTYPES, TIME_FIELDS  # noqa: E402
+from helios_lpr.io.records import TIME_FIELDS  # noqa: E402
 from helios_lpr.io.scans import records_to_points  # noqa: E402
 
-STAMP_NS = 1_690_000_000_123_456_789
 STORAGES = ("ros1", "sqlite3", "mcap")
 # driver layout -> (raw HeLiPR layout it is made from, driver name decoded, sensor)
 CASES = {
@@ -32,35 +32,6 @@ CASES = {
     "robosense": ("velodyne", "hesai-robosense", None),
     "nebula": ("velodyne", "nebula", None),
 }
-
-
-def raw_records(fmt: str, rng: np.random.Generator, n: int = 700) -> np.ndarray:
-    """Raw HeLiPR records with integer-valued intensities and times within one 100 ms sweep."""
-    rec = np.zeros(n, RECORD_DTYPES[fmt])
-    for axis in "xyz":
-        rec[axis] = rng.uniform(-40, 40, n)
-    field, scale = TIME_FIELDS[fmt]
-    rec[field] = np.round(rng.uniform(0.0, 0.1, n) / scale)
-    for name in ("intensity", "reflectivity"):
-        if name in rec.dtype.names and not (fmt.startswith("aeva") and name == "intensity"):
-            rec[name] = rng.integers(0, 256, n)
-    for name in ("ring", "line", "line_index"):
-        if name in rec.dtype.names:
-            rec[name] = rng.integers(0, 6, n)
-    if fmt.startswith("aeva"):
-        rec["velocity"] = rng.normal(0, 1, n)
-        rec["intensity"] = rng.uniform(-70, -50, n)
-    return rec
-
-
-def write_cloud(bag: BagWriter, topic: str, records, fmt: str, layout: str, stamp: int) -> None:
-    packed = driver_records(records, fmt, layout, stamp)
-    if layout == LIVOX_CUSTOM:
-        field, scale = TIME_FIELDS[fmt]
-        first = int(np.round(records[field].min() * scale * 1e9))
-        bag.livox_custom(topic, stamp, "livox_frame", stamp + first, packed)
-    else:
-        bag.pointcloud2(topic, stamp, f"{layout}_frame", packed)
 
 
 def bag_path(tmp_path, storage: str, name: str = "Town01"):
@@ -89,7 +60,8 @@ def test_every_driver_layout_decodes_to_the_raw_readers_points_and_times(
     assert cloud.driver.name == driver_name and cloud.driver.sensor == sensor
     np.testing.assert_array_equal(cloud.points, records_to_points(records, fmt))
     absolute = cloud.driver.time_absolute and layout != LIVOX_CUSTOM
-    tolerance_s = 1e-6 if absolute else 1e-12  # f64 absolute stamps keep about 0.3 us
+    # f64 absolute stamps keep about 0.3 us; integer-ns fields round float seconds to 0.5 ns
+    tolerance_s = 1e-6 if absolute else 1e-9
     np.testing.assert_allclose(cloud.times_s, records[field] * scale, rtol=0, atol=tolerance_s)
 
 

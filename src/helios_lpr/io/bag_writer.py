@@ -52,7 +52,10 @@ class BagWriter:
     ) -> None:
         self.writer.close()
 
-    def _write(self, topic: str, msgtype: str, stamp_ns: int, message) -> None:
+    def _write(
+        self, topic: str, msgtype: str, stamp_ns: int, message, log_ns: int | None = None
+    ) -> None:
+        """Serialize and write; the bag (receive) time is `log_ns`, by default the stamp."""
         if topic not in self.connections:
             self.connections[topic] = self.writer.add_connection(
                 topic, msgtype, typestore=self.store
@@ -61,7 +64,8 @@ class BagWriter:
             data = self.store.serialize_cdr(message, msgtype)
         else:
             data = self.store.serialize_ros1(message, msgtype)
-        self.writer.write(self.connections[topic], int(stamp_ns), data)
+        when = int(stamp_ns if log_ns is None else log_ns)
+        self.writer.write(self.connections[topic], when, data)
 
     def header(self, stamp_ns: int, frame_id: str):
         types = self.store.types
@@ -71,9 +75,17 @@ class BagWriter:
         extra = {} if self.ros2 else {"seq": 0}
         return types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id, **extra)
 
-    def pointcloud2(self, topic: str, stamp_ns: int, frame_id: str, records: np.ndarray) -> None:
+    def pointcloud2(
+        self,
+        topic: str,
+        stamp_ns: int,
+        frame_id: str,
+        records: np.ndarray,
+        log_ns: int | None = None,
+    ) -> None:
         """One unorganised cloud (height 1) whose field table is the structured dtype of
-        `records` (names, offsets, types; little-endian; itemsize = point_step)."""
+        `records` (names, offsets, types; little-endian; itemsize = point_step); bag time
+        `log_ns` (default: the header stamp)."""
         types = self.store.types
         field_type = types["sensor_msgs/msg/PointField"]
         fields = []
@@ -93,7 +105,7 @@ class BagWriter:
             data=np.ascontiguousarray(records).view(np.uint8).reshape(-1),
             is_dense=False,
         )
-        self._write(topic, "sensor_msgs/msg/PointCloud2", stamp_ns, message)
+        self._write(topic, "sensor_msgs/msg/PointCloud2", stamp_ns, message, log_ns)
 
     def livox_custom(
         self, topic: str, stamp_ns: int, frame_id: str, timebase_ns: int, records: np.ndarray

@@ -1,0 +1,236 @@
+"""`helios prepare BAG`: the same benchmark folders as the raw tree, poses from /tf or a pose
+topic, and bad bags refused with one line naming the file (exit 2), nothing half-written."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("rosbags")
+
+from _bag_helpers import STAMP_NS, raw_records, write_cloud  # noqa: E402
+from helios_lpr.cli import app  # noqa: E402
+from helios_lpr.io import list_sequences  # noqa: E402
+from helios_lpr.io.bag_export import driver_records, write_raw_sequence_bag  # noqa: E402
+from helios_lpr.io.bag_writer import BagWriter  # noqa: E402
+from helios_lpr.preparation import PrepareOptions, prepare  # noqa: E402
+from helios_lpr.preparation.bags import discover_bags, prepare_bags  # noqa: E402
+
+FRAME_NS = 100_000_000
+
+
+@pytest.fixture(scope="module")
+def simulated_raw(tmp_path_factory):
+    """A 12 m simulated drive with all four HeLiPR sensors in the raw layouts (`simulate --raw`)."""
+    from helios_lpr.simulation import simulate
+    from helios_lpr.simulation.presets import DatasetSpec, PlaceSpec
+
+    spec = DatasetSpec(
+        "mini",
+        (PlaceSpec("test", "Town", "town", 1, 12.0, 110.0),),
+        sensors=("Aeva", "Avia", "Ouster", "Velodyne"),
+    )
+    root = simulate(spec, tmp_path_factory.mktemp("sim"), progress=False, write_raw=True)
+    return root / "raw"
+
+
+def _scans(folder) -> dict[str, tuple[np.ndarray, list[np.ndarray]]]:
+    return {
+        s.name: (s.timestamps_ns, [np.fromfile(p, "<f4").reshape(-1, 4) for p in s.scan_paths])
+        for s in list_sequences(folder)
+    }
+
+
+@pytest.mark.parametrize("storage", ["mcap", "ros1"])
+def test_a_bag_of_a_simulated_drive_prepares_to_the_raw_trees_keyframes_and_points(
+    simulated_raw, tmp_path, storage
+):
+    # Ouster original layout, Livox CustomMsg, Aeva File Player layout, Velodyne XYZIRT
+    bag = tmp_path / ("Town01.bag" if storage == "ros1" else "Town01")
+    write_raw_sequence_bag(simulated_raw / "Town01", bag, storage)
+    prepare(simulated_raw, tmp_path / "from_raw", progress=False)
+    result = CliRunner().invoke(
+        app, ["prepare", str(bag), "--out", str(tmp_path / "from_bag"), "--no-progress"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "Town01-Avia: 3 keyframes of 3 scans, undistorted, written" in result.output
+    raw, from_bag = _scans(tmp_path / "from_raw"), _scans(tmp_path / "from_bag")
+    assert sorted(from_bag) == ["Town01-Aeva", "Town01-Avia", "Town01-Ouster", "Town01-Velodyne"]
+    for name, (stamps, scans) in raw.items():
+        np.testing.assert_array_equal(from_bag[name][0], stamps)
+        for ours, reference in zip(from_bag[name][1], scans, strict=True):
+            assert np.abs(ours[:, :3] - reference[:, :3]).max() * 100.0 <= 1e-5  # metres
+            np.testing.assert_allclose(ours[:, 3], reference[:, 3], atol=1e-6)
+    rerun = CliRunner().invoke(
+        app, ["prepare", str(bag), "--out", str(tmp_path / "from_bag"), "--no-progress"]
+    )
+    assert rerun.exit_code == 0 and rerun.output.count("skipped (already prepared)") == 4
+
+
+# ------------------------------------------------------------------------------------- poses
+def make_pose(translation_m: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    pose[:3, 3] = translation_m
+    return pose
+
+
+def _drive_pose(t_s: float) -> np.ndarray:
+    """Base pose: forward at 8 m/s while turning at 0.4 rad/s."""
+    return make_pose(np.array([8.0 * t_s, 0.5 * t_s**2, 0.0]), np.array([0.0, 0.0, 0.4 * t_s]))
+
+
+MOUNT = make_pose(np.array([1.2, -0.3, 1.9]), np.array([0.02, -0.01, 0.3]))
+ODOM_IN_MAP = make_pose(np.array([100.0, 50.0, 0.0]), np.array([0.0, 0.0, 1.0]))
+
+
+def _posed_bag(path, storage, poses: str, frames: int = 4) -> np.ndarray:
+    """Velodyne clouds in frame `velodyne`, base poses at 50 Hz as `poses` (tf, odometry or
+    pose); returns the pose stamps."""
+    rng = np.random.default_rng(5)
+    stamps = STAMP_NS + np.arange(5 * frames + 1, dtype=np.int64) * 20_000_000
+    with BagWriter(path, storage) as bag:
+        bag.tf(STAMP_NS, "base_link", "velodyne", MOUNT, static=True)
+        if poses == "tf":
+            bag.tf(STAMP_NS, "map", "odom", ODOM_IN_MAP, static=True)
+        for stamp in stamps:
+            pose = _drive_pose((stamp - STAMP_NS) * 1e-9)
+            if poses == "tf":
+                bag.tf(int(stamp), "odom", "base_link", pose)
+            else:
+                bag.odometry("/odom", int(stamp), "odom", "base_link", pose)
+        for k in range(frames):
+            records = raw_records("velodyne", rng)
+            stamp = STAMP_NS + k * FRAME_NS
+            write_cloud(bag, "/velodyne_points", records, "velodyne", "velodyne", stamp, "velodyne")
+    return stamps
+
+
+@pytest.mark.parametrize("storage", ["ros1", "sqlite3"])
+def test_tf_is_chained_from_the_lidar_frame_to_the_root_and_interpolated(tmp_path, storage):
+    bag = tmp_path / ("Yard01.bag" if storage == "ros1" else "Yard01")
+    stamps = _posed_bag(bag, storage, "tf")
+    (source,) = discover_bags([bag])
+    assert source.folder_name == "Yard01-Velodyne"
+    np.testing.assert_array_equal(source.trajectory.stamps_ns, stamps)
+    expected = np.stack([ODOM_IN_MAP @ _drive_pose((s - STAMP_NS) * 1e-9) @ MOUNT for s in stamps])
+    np.testing.assert_allclose(source.trajectory.poses, expected, atol=1e-9)
+    middle = source.trajectory.interpolate(np.array([STAMP_NS + 10_000_000]))[0]
+    assert np.linalg.norm(middle[:3, 3] - (expected[0, :3, 3] + expected[1, :3, 3]) / 2) < 1e-3
+
+
+def test_an_odometry_topic_is_carried_to_the_lidar_frame_through_tf_static(tmp_path):
+    bag = tmp_path / "Yard01"
+    stamps = _posed_bag(bag, "mcap", "odometry")
+    (source,) = discover_bags([bag], poses_topic="/odom")
+    expected = np.stack([_drive_pose((s - STAMP_NS) * 1e-9) @ MOUNT for s in stamps])
+    np.testing.assert_allclose(source.trajectory.poses, expected, atol=1e-9)
+    reports = prepare_bags(
+        [bag], tmp_path / "out", PrepareOptions(keyframe_m=0.0), poses_topic="/odom",
+        progress=False,
+    )  # fmt: skip
+    assert reports[0].keyframes == 4 and reports[0].undistorted
+
+
+# --------------------------------------------------------------------------------- bad input
+def _cli(bag, out, *extra):
+    arguments = ["prepare", str(bag), "--out", str(out), "--no-progress", *extra]
+    return CliRunner().invoke(app, arguments)
+
+
+def _assert_refused(result, out, *words):
+    assert result.exit_code == 2, result.output
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
+    for word in words:
+        assert word in lines[0], lines[0]
+    assert not out.exists() or not [p for p in out.iterdir() if p.name != ".partial"]
+
+
+def _velodyne_bag(path, storage="mcap", stamps=(0, 1, 2), topics=("/velodyne_points",),
+                  edit=None):  # fmt: skip
+    rng = np.random.default_rng(6)
+    with BagWriter(path, storage) as bag:
+        for k in range(4):
+            bag.tf(STAMP_NS + k * FRAME_NS, "map", "velodyne", _drive_pose(k * 0.1))
+        for index, k in enumerate(stamps):
+            for topic in topics:
+                records = raw_records("velodyne", rng)
+                if edit is not None:
+                    records = edit(index, records)
+                stamp = STAMP_NS + k * FRAME_NS
+                write_cloud(bag, topic, records, "velodyne", "velodyne", stamp, "velodyne")
+
+
+def test_a_truncated_bag_is_refused_in_one_line(tmp_path):
+    bag = tmp_path / "Yard01.bag"
+    _velodyne_bag(bag, "ros1")
+    bag.write_bytes(bag.read_bytes()[:-5000])
+    _assert_refused(_cli(bag, tmp_path / "out"), tmp_path / "out", "Yard01.bag")
+
+
+def test_a_bag_without_a_point_cloud_lists_its_topics(tmp_path):
+    bag = tmp_path / "Yard01"
+    with BagWriter(bag, "mcap") as writer:
+        writer.odometry("/odom", STAMP_NS, "odom", "base_link", np.eye(4))
+    _assert_refused(
+        _cli(bag, tmp_path / "out"), tmp_path / "out",
+        "no PointCloud2 or Livox CustomMsg topic", "/odom (nav_msgs/msg/Odometry)",
+    )  # fmt: skip
+
+
+def test_stamps_going_backwards_are_refused_naming_the_message(tmp_path):
+    bag = tmp_path / "Yard01"
+    records = raw_records("velodyne", np.random.default_rng(8))
+    with BagWriter(bag, "mcap") as writer:
+        writer.tf(STAMP_NS, "map", "velodyne", np.eye(4))
+        for index, k in enumerate((0, 2, 1)):  # received in order, header stamps out of order
+            packed = driver_records(records, "velodyne", "velodyne", STAMP_NS + k * FRAME_NS)
+            stamp, received = STAMP_NS + k * FRAME_NS, STAMP_NS + index * FRAME_NS
+            writer.pointcloud2("/velodyne_points", stamp, "velodyne", packed, log_ns=received)
+    _assert_refused(_cli(bag, tmp_path / "out"), tmp_path / "out", "message 2", "backwards")
+
+
+def test_two_topics_claiming_one_sensor_are_refused(tmp_path):
+    bag = tmp_path / "Yard01"
+    _velodyne_bag(bag, topics=("/front/points", "/rear/points"))
+    _assert_refused(
+        _cli(bag, tmp_path / "out"), tmp_path / "out", "/front/points", "/rear/points",
+        "claim sensor Velodyne",
+    )  # fmt: skip
+    ok = _cli(bag, tmp_path / "out", "--topic", "/rear/points", "--sensor", "VLP")
+    assert ok.exit_code == 0 and "Yard01-VLP" in ok.output and "generic preprocessing" in ok.output
+
+
+def test_empty_and_all_nan_clouds_are_refused_and_partial_nan_rows_dropped(tmp_path):
+    def empty_second(index, records):
+        return records[:0] if index == 1 else records
+
+    def nan_second(index, records):
+        records = records.copy()
+        records["x"][: 1 if index != 1 else len(records)] = np.nan
+        return records
+
+    for name, edit in (("Empty01", empty_second), ("Nan01", nan_second)):
+        bag = tmp_path / name
+        _velodyne_bag(bag, edit=edit)
+        out = tmp_path / f"out_{name}"
+        _assert_refused(_cli(bag, out, "--keyframe-m", "0"), out, name, "message 1", "no finite")
+    bag = tmp_path / "Yard01"
+    _velodyne_bag(bag, edit=lambda index, records: nan_second(0, records))
+    assert _cli(bag, tmp_path / "out", "--keyframe-m", "0").exit_code == 0
+
+
+def test_firing_times_in_another_unit_are_refused_not_undistorted(tmp_path):
+    def milliseconds(index, records):
+        records = records.copy()
+        records["time"] *= 1000.0
+        return records
+
+    bag = tmp_path / "Yard01"
+    _velodyne_bag(bag, edit=milliseconds)
+    _assert_refused(_cli(bag, tmp_path / "out"), tmp_path / "out", "beyond one sweep")
+    assert _cli(bag, tmp_path / "out", "--no-undistort").exit_code == 0
