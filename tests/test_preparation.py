@@ -265,3 +265,148 @@ def test_simulate_raw_then_prepare_gives_the_direct_folders_back(tmp_path):
         assert abs(len(prepared.timestamps_ns) - len(reference.timestamps_ns)) <= 1
         gap = np.linalg.norm(prepared.positions_m[0] - reference.positions_m[0])
         assert gap < 1.0  # the same drive, keyframed the same way (within a frame of travel)
+
+
+# ------------------------------------------------------------------- what a review found
+def _rewrite_ground_truth(gt: Path, shift_x_m: float) -> None:
+    rows = [line.split() for line in gt.read_text().splitlines()]
+    moved = [f"{r[0]} {float(r[1]) + shift_x_m:.9f} {' '.join(r[2:])}\n" for r in rows]
+    gt.write_text("".join(moved))
+
+
+@pytest.mark.parametrize("change", ["poses moved", "scans deleted", "another drive"])
+def test_a_source_changed_since_it_was_prepared_is_refused_not_skipped(raw_tree, tmp_path, change):
+    out = tmp_path / "out"
+    prepare(raw_tree, out, progress=False)
+    before = (out / "Town01-Avia" / "LiDAR").iterdir()
+    before = {p.name: p.read_bytes() for p in before}
+    if change == "poses moved":
+        _rewrite_ground_truth(raw_tree / "Town01" / "LiDAR_GT" / "Avia_gt.txt", 10.0)
+    elif change == "scans deleted":
+        for path in sorted((raw_tree / "Town01" / "LiDAR" / "Avia").glob("*.bin"))[1:3]:
+            path.unlink()
+    else:
+        import shutil
+
+        shutil.rmtree(raw_tree / "Town01")
+        shutil.copytree(raw_tree / "Town02", raw_tree / "Town01")
+        for path in (raw_tree / "Town01" / "LiDAR" / "Avia").glob("*.bin"):  # other recordings
+            write_records(path, _avia_records(np.random.default_rng(9)), "avia")
+    with pytest.raises(ValueError, match="Town01-Avia/prepare.json: prepared from .*changed"):
+        prepare(raw_tree, out, progress=False)
+    after = {p.name: p.read_bytes() for p in (out / "Town01-Avia" / "LiDAR").iterdir()}
+    assert after == before
+
+
+def _write_nclt_date(root: Path, date: str, rng: np.random.Generator) -> None:
+    utimes = 1_326_000_000_000_000 + np.arange(3) * 100_000
+    for utime in utimes:
+        rec = np.zeros(1500, RECORD_DTYPES["nclt"])
+        for axis in "xyz":
+            rec[axis] = rng.integers(16000, 24000, 1500)
+        write_records(root / date / "velodyne_sync" / f"{utime}.bin", rec, "nclt")
+    lines = [f"{u},{0.5 * i},0,0,0,0,0" for i, u in enumerate(utimes)]
+    (root / date / f"groundtruth_{date}.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_nclt_dates_prepared_one_at_a_time_keep_their_numbers(tmp_path):
+    rng = np.random.default_rng(11)
+    for date in ("2012-01-08", "2012-01-15", "2012-02-02"):
+        _write_nclt_date(tmp_path / "raw", date, rng)
+    out = tmp_path / "out"
+    options = PrepareOptions(keyframe_m=0.0)
+    # the middle date first, then the last, then the earliest is added
+    for date in ("2012-01-15", "2012-02-02", "2012-01-08"):
+        reports = prepare(tmp_path / "raw" / date, out, "nclt", options, progress=False)
+        assert [r.skipped for r in reports] == [False]
+    dates = {
+        folder.name: json.loads((folder / MARKER).read_text())["sequence"]
+        for folder in sorted(out.glob("NCLT*"))
+    }
+    assert dates == {
+        "NCLT01-HDL32": "2012-01-15", "NCLT02-HDL32": "2012-02-02", "NCLT03-HDL32": "2012-01-08"
+    }  # fmt: skip
+    again = prepare(tmp_path / "raw", out, "nclt", options, progress=False)
+    assert [r.skipped for r in again] == [True, True, True]  # all three, none twice
+
+
+def _write_velodyne_drive(root: Path, time_of, rng: np.random.Generator) -> None:
+    stamps = BASE_NS + np.arange(3, dtype=np.int64) * FRAME_NS
+    for stamp in stamps:
+        rec = np.zeros(2000, RECORD_DTYPES["velodyne"])
+        for axis in "xyz":
+            rec[axis] = rng.uniform(-30, 30, 2000)
+        rec["time"] = time_of(rng.uniform(0.0, 0.1, 2000), stamp)
+        write_records(root / "Town01" / "LiDAR" / "Velodyne" / f"{stamp}.bin", rec, "velodyne")
+    poses = np.tile(np.eye(4), (len(stamps), 1, 1))
+    poses[:, 0, 3] = 10.0 * np.arange(len(stamps))
+    gt = root / "Town01" / "LiDAR_GT" / "Velodyne_gt.txt"
+    gt.parent.mkdir(parents=True, exist_ok=True)
+    rows = pose_to_xyzquat(poses)
+    gt.write_text("".join(f"{t} " + " ".join(f"{v:.9f}" for v in r) + "\n"
+                          for t, r in zip(stamps, rows, strict=True)))  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "unit", ["absolute seconds", "milliseconds", "shifted by 2 s"],
+)
+def test_firing_times_beyond_one_sweep_are_refused(tmp_path, unit):
+    wrong = {
+        "absolute seconds": lambda t, stamp: stamp * 1e-9 + t,
+        "milliseconds": lambda t, stamp: t * 1000.0,
+        "shifted by 2 s": lambda t, stamp: t + 2.0,
+    }[unit]
+    _write_velodyne_drive(tmp_path / "raw", wrong, np.random.default_rng(12))
+    with pytest.raises(ValueError, match="Velodyne/.*bin: per-point firing times .* beyond one"):
+        prepare(tmp_path / "raw", tmp_path / "out", progress=False)
+    assert not (tmp_path / "out" / "Town01-Velodyne").exists()
+
+
+def test_firing_times_within_one_sweep_are_undistorted(tmp_path):
+    _write_velodyne_drive(tmp_path / "raw", lambda t, stamp: t, np.random.default_rng(12))
+    (report,) = prepare(tmp_path / "raw", tmp_path / "out", progress=False)
+    assert report.undistorted and report.keyframes == 3
+
+
+@pytest.mark.parametrize(
+    "arguments, message",
+    [
+        (["--sensors", "Avia,Ouser"], "unknown sensor Ouser"),
+        (["--keyframe-m", "nan"], "--keyframe-m must be a finite number"),
+        (["--points", "1"], "--points must be >= 8"),
+        (["--points", "7", "--voxel-search", "linear"], "--points must be >= 8"),
+    ],
+)
+def test_prepare_cli_refuses_bad_options_in_one_line(raw_tree, tmp_path, arguments, message):
+    from helios_lpr.cli import app
+
+    out = tmp_path / "o"
+    result = CliRunner().invoke(app, ["prepare", str(raw_tree), "--out", str(out), *arguments])
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert result.output.count("\n") == 1 and not (out / "Town01-Avia").exists()
+
+
+def test_eight_points_per_scan_still_work(raw_tree, tmp_path):
+    reports = prepare(raw_tree, tmp_path / "o", options=PrepareOptions(n_points=8), progress=False)
+    scan = np.fromfile(next((tmp_path / "o" / "Town01-Avia" / "LiDAR").iterdir()), "<f4")
+    assert reports[0].keyframes == 3 and scan.shape == (32,)
+
+
+def test_a_scan_name_too_long_for_a_stamp_is_refused_naming_it(raw_tree, tmp_path):
+    first = sorted((raw_tree / "Town01" / "LiDAR" / "Avia").glob("*.bin"))[0]
+    first.rename(first.with_name("1" * 25 + ".bin"))
+    with pytest.raises(ValueError, match="1111111111111111111111111.bin is not a stamp"):
+        prepare(raw_tree, tmp_path / "o", progress=False)
+
+
+def test_a_rerun_removes_the_work_folders_a_killed_prepare_left(raw_tree, tmp_path):
+    import os
+
+    partial = tmp_path / "out" / ".partial"
+    stale = partial / "Town01-Avia.999999999.x1y2z3" / "Town01-Avia" / "LiDAR"
+    stale.mkdir(parents=True)
+    (stale / "1.bin").write_bytes(b"half")
+    live = partial / f"Town02-Avia.{os.getpid()}.abc"  # a process still running: kept
+    live.mkdir()
+    prepare(raw_tree, tmp_path / "out", progress=False)
+    assert sorted(p.name for p in partial.iterdir()) == [live.name]

@@ -33,7 +33,7 @@ from typing import Protocol
 import numpy as np
 
 from helios_lpr.atomic import write_text
-from helios_lpr.preparation.sources import RawSource, discover, read_timed_points
+from helios_lpr.preparation.sources import RawSource, discover, nclt_numbers, read_timed_points
 from helios_lpr.preparation.undistort import Trajectory, undistort
 
 MARKER = "prepare.json"
@@ -118,7 +118,9 @@ def prepare(
     in `out` without a prepare.json, prepared with other options or from a source that changed
     since (scan names, sizes, poses) raises ValueError before any work.
     """
-    return prepare_sources(discover(raw, dataset, sensors), out, options, workers, progress)
+    numbered = nclt_numbers(out) if dataset == "nclt" else None
+    sources = discover(raw, dataset, sensors, numbered)
+    return prepare_sources(sources, out, options, workers, progress)
 
 
 def prepare_sources(

@@ -10,7 +10,9 @@
 (PROTOCOL.md 2 and 3.) MulRan and NCLT poses are turned into sensor poses with the extrinsics of
 PROTOCOL.md 3; their records carry no firing times, so those scans are not undistorted. NCLT dates
 are numbered in sorted order (`NCLT01` = the earliest); the date is kept in each folder's
-`prepare.json`. RAW may be one sequence folder or a folder of sequence folders.
+`prepare.json`, and dates prepared earlier into the same root keep their numbers (new dates come
+after them, so a date prepared later may get a higher number than a later date). RAW may be one
+sequence folder or a folder of sequence folders.
 """
 
 from __future__ import annotations
@@ -65,10 +67,15 @@ class RawSource:
             yield (*read_timed_points(path, self.fmt), str(path))
 
     def fingerprint(self) -> dict:
-        """What the output depends on in the source: scan names and sizes, the poses (hashes)."""
+        """What the output depends on in the source: scan names and sizes, the bytes of the first
+        and last scans, the poses (hashes; reading every scan would cost a full pass)."""
         sizes = [p.stat().st_size for p in self.scan_paths]
         names = "\n".join(p.name for p in self.scan_paths)
+        edges = hashlib.sha256()
+        for path in dict.fromkeys([self.scan_paths[0], self.scan_paths[-1]]):  # in order, once
+            edges.update(path.read_bytes())
         return {
+            "edge_scans_sha256": edges.hexdigest(),
             "scans": len(self.scan_paths),
             "names_sha256": hashlib.sha256(names.encode()).hexdigest(),
             "bytes": int(sum(sizes)),
@@ -85,9 +92,15 @@ def trajectory_hash(trajectory: Trajectory) -> str:
 
 
 def discover(
-    raw: str | Path, dataset: str = "helipr", sensors: tuple[str, ...] | None = None
+    raw: str | Path,
+    dataset: str = "helipr",
+    sensors: tuple[str, ...] | None = None,
+    numbered: dict[str, int] | None = None,
 ) -> list[RawSource]:
     """Every sensor of every drive under `raw` (sorted by output folder name).
+
+    numbered (NCLT): dates already prepared -> their NCLT number (`nclt_numbers` of the output
+    root); they keep it, and new dates take the next numbers in date order.
 
     Raises ValueError naming the folder or file when nothing is found, a ground-truth file is
     missing, or a name does not map to `<Place><NN>-<Sensor>`.
@@ -95,7 +108,7 @@ def discover(
     raw = Path(raw)
     if not raw.is_dir():
         raise ValueError(f"{raw}: not a directory")
-    finders = {"helipr": _helipr, "mulran": _mulran, "nclt": _nclt}
+    finders = {"helipr": _helipr, "mulran": _mulran, "nclt": lambda r: _nclt(r, numbered or {})}
     if dataset not in finders:
         raise ValueError(f"unknown raw dataset {dataset!r}; known: {', '.join(DATASETS)}")
     found = sorted(finders[dataset](raw), key=lambda s: s.folder_name)
@@ -230,10 +243,39 @@ def _mulran(raw: Path) -> list[RawSource]:
     return out
 
 
-def _nclt(raw: Path) -> list[RawSource]:
+def nclt_numbers(out: str | Path) -> dict[str, int]:
+    """Date -> NN of the `NCLT<NN>-HDL32` folders already prepared under `out` (their
+    prepare.json records the date as `sequence`)."""
+    import json
+
+    numbers = {}
+    for marker in sorted(Path(out).glob("NCLT[0-9][0-9]-HDL32/prepare.json")):
+        try:
+            date = json.loads(marker.read_text()).get("sequence")
+        except (OSError, ValueError):
+            continue  # the folder check of `prepare` names the unreadable file
+        if isinstance(date, str):
+            numbers[date] = int(marker.parent.name[4:6])
+    return numbers
+
+
+def _nclt_numbering(dates: list[Path], numbered: dict[str, int]) -> list[tuple[int, Path]]:
+    """Known dates keep their number; new ones follow the highest in date order."""
+    following = max(numbered.values(), default=0) + 1
+    out = []
+    for seq in dates:  # sorted by name = by date
+        if seq.name in numbered:
+            out.append((numbered[seq.name], seq))
+        else:
+            out.append((following, seq))
+            following += 1
+    return out
+
+
+def _nclt(raw: Path, numbered: dict[str, int]) -> list[RawSource]:
     out = []
     dates = _sequence_dirs(raw, lambda p: (p / "velodyne_sync").is_dir())
-    for number, seq in enumerate(dates, start=1):
+    for number, seq in _nclt_numbering(dates, numbered):
         folder = seq / "velodyne_sync"
         gt_name = f"groundtruth_{seq.name}.csv"
         candidates = [seq / gt_name, seq.parent / gt_name]
