@@ -100,6 +100,8 @@ def _posed_bag(path, storage, poses: str, frames: int = 4) -> np.ndarray:
             pose = _drive_pose((stamp - STAMP_NS) * 1e-9)
             if poses == "tf":
                 bag.tf(int(stamp), "odom", "base_link", pose)
+            elif poses == "pose":
+                bag.pose_stamped("/pose", int(stamp), "odom", pose @ MOUNT)
             else:
                 bag.odometry("/odom", int(stamp), "odom", "base_link", pose)
         for k in range(frames):
@@ -133,6 +135,34 @@ def test_an_odometry_topic_is_carried_to_the_lidar_frame_through_tf_static(tmp_p
         progress=False,
     )  # fmt: skip
     assert reports[0].keyframes == 4 and reports[0].undistorted
+
+
+def test_a_pose_stamped_topic_is_taken_as_the_lidar_pose(tmp_path):
+    bag = tmp_path / "Yard01.bag"
+    stamps = _posed_bag(bag, "ros1", "pose")
+    (source,) = discover_bags([bag], poses_topic="/pose")
+    expected = np.stack([_drive_pose((s - STAMP_NS) * 1e-9) @ MOUNT for s in stamps])
+    np.testing.assert_allclose(source.trajectory.poses, expected, atol=1e-9)
+
+
+def test_sensors_come_from_the_layout_then_the_frame_id_else_generic_with_a_note(tmp_path):
+    bag = tmp_path / "Yard01"
+    rng = np.random.default_rng(13)
+    with BagWriter(bag, "mcap") as writer:
+        for frame in ("pandar_top", "base_scan"):
+            writer.tf(STAMP_NS, "map", frame, np.eye(4))
+            writer.tf(STAMP_NS + FRAME_NS, "map", frame, np.eye(4))
+        records = raw_records("velodyne", rng)
+        write_cloud(writer, "/hesai/points", records, "velodyne", "hesai", STAMP_NS, "pandar_top")
+        generic = np.zeros(50, [("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+        generic["x"] = rng.uniform(5, 20, 50)
+        writer.pointcloud2("/scan/points", STAMP_NS, "base_scan", generic)
+    hesai, generic_source = discover_bags([bag])
+    assert (hesai.folder_name, generic_source.folder_name) == ("Yard01-Hesai", "Yard01-Lidar")
+    assert hesai.timed and "generic preprocessing" in hesai.note and not hesai.livox
+    assert not generic_source.timed and "not undistorted" in generic_source.note
+    velodyne = discover_bags([bag], topics=["/hesai/points"], sensor="Velodyne")[0]
+    assert velodyne.folder_name == "Yard01-Velodyne" and velodyne.note == ""
 
 
 # --------------------------------------------------------------------------------- bad input

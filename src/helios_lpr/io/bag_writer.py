@@ -155,20 +155,31 @@ class BagWriter:
         topic = "/tf_static" if static else "/tf"
         self._write(topic, "tf2_msgs/msg/TFMessage", stamp_ns, message)
 
-    def odometry(
-        self, topic: str, stamp_ns: int, parent: str, child: str, pose: np.ndarray
-    ) -> None:
-        """A nav_msgs/Odometry with the pose of `child` in `parent` (covariances and twist 0)."""
+    def _geometry_pose(self, pose: np.ndarray):
         from helios_lpr.geometry import pose_to_xyzquat
 
         types = self.store.types
         row = pose_to_xyzquat(np.asarray(pose, np.float64)[None])[0]
-        geometry_pose = types["geometry_msgs/msg/Pose"](
+        return types["geometry_msgs/msg/Pose"](
             position=types["geometry_msgs/msg/Point"](x=row[0], y=row[1], z=row[2]),
             orientation=types["geometry_msgs/msg/Quaternion"](
                 x=row[3], y=row[4], z=row[5], w=row[6]
             ),
         )
+
+    def pose_stamped(self, topic: str, stamp_ns: int, parent: str, pose: np.ndarray) -> None:
+        """A geometry_msgs/PoseStamped (a pose in `parent`; the posed frame is not named)."""
+        message = self.store.types["geometry_msgs/msg/PoseStamped"](
+            header=self.header(stamp_ns, parent), pose=self._geometry_pose(pose)
+        )
+        self._write(topic, "geometry_msgs/msg/PoseStamped", stamp_ns, message)
+
+    def odometry(
+        self, topic: str, stamp_ns: int, parent: str, child: str, pose: np.ndarray
+    ) -> None:
+        """A nav_msgs/Odometry with the pose of `child` in `parent` (covariances and twist 0)."""
+        types = self.store.types
+        geometry_pose = self._geometry_pose(pose)
         zero3 = types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
         message = types["nav_msgs/msg/Odometry"](
             header=self.header(stamp_ns, parent),
