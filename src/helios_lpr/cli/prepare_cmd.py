@@ -25,6 +25,9 @@ def prepare_cmd(
         None, "--poses-topic", help="Bags: nav_msgs/Odometry or PoseStamped topic (else /tf)."
     ),
     sequence: str = typer.Option(None, "--sequence", help="Bags: <Place><NN> name of one bag."),
+    odometry: str = typer.Option(
+        None, "--odometry", help="Bags without poses: kiss-icp LiDAR odometry on the clouds."
+    ),
     workers: int = typer.Option(1, "--workers", help="Sequences prepared in parallel processes."),
     keyframe_m: float = typer.Option(5.0, "--keyframe-m", help="Keyframe spacing (m)."),
     max_range_m: float = typer.Option(100.0, "--max-range-m", help="Range crop (m)."),
@@ -54,7 +57,8 @@ def prepare_cmd(
       helios prepare data/tiny/raw --out data/tiny_prepared\n
       helios prepare /data/HeLiPR/Roundabout01 --out data/helipr --sensors Avia,Aeva --workers 4\n
       helios prepare /data/MulRan --dataset mulran --out data/mulran\n
-      helios prepare Yard01.mcap --out data/robot --poses-topic /odometry
+      helios prepare Yard01.mcap --out data/robot --poses-topic /odometry\n
+      helios prepare Yard01.bag --out data/robot --odometry kiss-icp
     """
     from helios_lpr.io.bags import BagError, is_bag
     from helios_lpr.preparation import DATASETS, PrepareOptions
@@ -70,8 +74,8 @@ def prepare_cmd(
     bags = [p for p in paths if is_bag(p)]
     try:
         if bags:
-            reports = _prepare_bags(paths, bags, out, options, topic, sensor, poses_topic,
-                                    sequence, workers, progress)  # fmt: skip
+            choices = (tuple(topic), sensor, poses_topic, sequence, odometry)
+            reports = _prepare_bags(paths, bags, out, options, choices, workers, progress)
         else:
             reports = _prepare_raw(paths, out, dataset, options, sensors, workers, progress)
     except (OSError, ValueError, BagError) as exc:
@@ -89,15 +93,16 @@ def _prepare_raw(paths, out, dataset, options, sensors, workers, progress):
     return prepare(paths[0], out, dataset, options, chosen, workers, progress)
 
 
-def _prepare_bags(paths, bags, out, options, topic, sensor, poses_topic, sequence, workers,
-                  progress):  # fmt: skip
+def _prepare_bags(paths, bags, out, options, choices, workers, progress):
     from helios_lpr.preparation.bags import prepare_bags
 
     others = [str(p) for p in paths if p not in bags]
     if others:
         fail(f"{others[0]}: not a bag; give either bags or one raw folder")
-    return prepare_bags(bags, out, options, tuple(topic), sensor, poses_topic, sequence,
-                        workers, progress)  # fmt: skip
+    topics, sensor, poses_topic, sequence, odometry = choices
+    return prepare_bags(
+        bags, out, options, topics, sensor, poses_topic, sequence, workers, progress, odometry
+    )
 
 
 def _print_reports(reports) -> None:

@@ -9,7 +9,8 @@ driver layout, sensor and poses.
   Two topics of one bag claiming one sensor are refused.
 - Poses (sensor -> world): a `nav_msgs/Odometry` or `geometry_msgs/PoseStamped` topic
   (`poses_topic`; its child frame carried to the LiDAR frame through /tf_static when linked), else
-  `/tf` + `/tf_static` chained from the LiDAR frame to its root.
+  `/tf` + `/tf_static` chained from the LiDAR frame to its root, or with `odometry="kiss-icp"`
+  LiDAR odometry on the topic's own clouds with their firing times.
 - Sequence name: `sequence`, else the bag's file or folder name; it must read `<Place><NN>`.
 - Checked before any work: header stamps increase strictly; messages are decoded only for the
   keyframes (streamed, one message in memory at a time).
@@ -111,14 +112,21 @@ def discover_bags(
     sensor: str | None = None,
     poses_topic: str | None = None,
     sequence: str | None = None,
+    odometry: str | None = None,
 ) -> list[BagSource]:
     """Every chosen LiDAR topic of every bag (module docstring); raises BagError/ValueError naming
-    the bag and the problem."""
+    the bag and the problem. odometry="kiss-icp": poses from LiDAR odometry on each topic's own
+    clouds (`preparation.odometry`), not from the bag."""
+    if odometry not in (None, "kiss-icp"):
+        raise ValueError(f"unknown odometry {odometry!r}; known: kiss-icp")
+    if odometry is not None and poses_topic is not None:
+        raise ValueError("give either a poses topic or an odometry, not both")
     if sequence is not None and len(bags) > 1:
         raise ValueError("a sequence name applies to one bag; name the bags like Town01.mcap")
     sources: list[BagSource] = []
     for path in bags:
-        sources.extend(_bag_sources(Path(path), tuple(topics), sensor, poses_topic, sequence))
+        found = _bag_sources(Path(path), tuple(topics), sensor, poses_topic, sequence, odometry)
+        sources.extend(found)
     names = [s.folder_name for s in sources]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
@@ -132,6 +140,7 @@ def _bag_sources(
     sensor: str | None,
     poses_topic: str | None,
     sequence: str | None,
+    odometry: str | None,
 ) -> list[BagSource]:
     sequence = sequence or _sequence_name(path)
     with open_bag(path) as bag:
@@ -146,7 +155,10 @@ def _bag_sources(
         out = []
         for info in infos:
             name, note = _sensor_of(info, sensor)
-            trajectory, tf = _trajectory(bag, info, poses_topic, tf)
+            if odometry is not None:
+                trajectory = _odometry_trajectory(bag, info)
+            else:
+                trajectory, tf = _trajectory(bag, info, poses_topic, tf)
             out.append(_source(path, sequence, name, note, info, trajectory))
     _refuse_shared_sensors(path, out)
     return out
@@ -232,6 +244,19 @@ def _trajectory(
     return Trajectory(poses.stamps_ns, poses.poses, f"{bag.path} /tf {poses.parent}"), tf
 
 
+def _odometry_trajectory(bag: Bag, info: _Topic) -> Trajectory:
+    """kiss-icp on every message of the topic (streamed), sensor poses at the header stamps."""
+    from helios_lpr.preparation.odometry import kiss_icp_poses
+
+    def clouds():
+        for index, (topic, kind, raw) in enumerate(bag.messages([info.name])):
+            cloud = bag.cloud(topic, kind, raw, index)
+            yield cloud.stamp_ns, cloud.points, cloud.times_s
+
+    stamps, poses = kiss_icp_poses(clouds())
+    return Trajectory(stamps, poses, f"{bag.path} {info.name} kiss-icp odometry")
+
+
 def _source(
     path: Path, sequence: str, sensor: str, note: str, info: _Topic, trajectory: Trajectory
 ) -> BagSource:
@@ -281,9 +306,10 @@ def prepare_bags(
     sequence: str | None = None,
     workers: int = 1,
     progress: bool = True,
+    odometry: str | None = None,
 ) -> list:
     """`helios prepare BAG...`: `discover_bags`, then the raw-tree pipeline (`prepare_sources`)."""
     from helios_lpr.preparation.pipeline import prepare_sources
 
-    sources = discover_bags(bags, topics, sensor, poses_topic, sequence)
+    sources = discover_bags(bags, topics, sensor, poses_topic, sequence, odometry)
     return prepare_sources(sources, out, options, workers, progress)
