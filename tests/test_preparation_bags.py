@@ -11,7 +11,7 @@ pytest.importorskip("rosbags")
 
 from _bag_helpers import STAMP_NS, raw_records, write_cloud  # noqa: E402
 from helios_lpr.cli import app  # noqa: E402
-from helios_lpr.io import list_sequences  # noqa: E402
+from helios_lpr.io import list_sequences, load_sequence  # noqa: E402
 from helios_lpr.io.bag_export import driver_records, write_raw_sequence_bag  # noqa: E402
 from helios_lpr.io.bag_writer import BagWriter  # noqa: E402
 from helios_lpr.preparation import PrepareOptions, prepare  # noqa: E402
@@ -62,6 +62,10 @@ def test_a_bag_of_a_simulated_drive_prepares_to_the_raw_trees_keyframes_and_poin
         for ours, reference in zip(from_bag[name][1], scans, strict=True):
             assert np.abs(ours[:, :3] - reference[:, :3]).max() * 100.0 <= 1e-5  # metres
             np.testing.assert_allclose(ours[:, 3], reference[:, 3], atol=1e-6)
+    for sequence in list_sequences(tmp_path / "from_bag"):  # evaluate reads these: the same
+        reference = load_sequence(tmp_path / "from_raw" / sequence.name)
+        np.testing.assert_allclose(sequence.poses, reference.poses, atol=1e-9)
+        np.testing.assert_allclose(sequence.positions_m, reference.positions_m, atol=1e-9)
     rerun = CliRunner().invoke(
         app, ["prepare", str(bag), "--out", str(tmp_path / "from_bag"), "--no-progress"]
     )

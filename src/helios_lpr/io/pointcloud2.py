@@ -223,7 +223,9 @@ def timed_points(
         points[:, column] = records[axis]
     points[:, 3] = _intensity(records, driver.intensity_field)
     times = _times_s(records, driver, stamp_ns, time_base_ns)
-    keep = np.isfinite(points).all(axis=1)
+    from helios_lpr.io.scans import finite_rows
+
+    keep = finite_rows(points)  # column by column: faster than a reduction over a 4-wide axis
     if times is not None:
         keep &= np.isfinite(times)
         times = times[keep]
