@@ -6,6 +6,8 @@ benchmarks) and to write results a ROS user can replay.
 
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 from types import TracebackType
 
@@ -19,7 +21,11 @@ _DATATYPES = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8
 
 
 class BagWriter:
-    """`with BagWriter(path, "mcap") as bag: bag.pointcloud2(...)`; the path must not exist."""
+    """`with BagWriter(path, "mcap") as bag: bag.pointcloud2(...)`; the path must not exist.
+
+    ROS 2: a path ending in `.mcap` / `.db3` becomes that single storage file (rosbags reads it
+    without metadata.yaml); any other path a bag folder.
+    """
 
     def __init__(self, path: str | Path, storage: str) -> None:
         if storage not in STORAGES:
@@ -38,11 +44,22 @@ class BagWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.ros2:
             plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
-            self.writer = Writer2(self.path, version=9, storage_plugin=plugin)
+            self.writer = Writer2(self._folder(), version=9, storage_plugin=plugin)
         else:
             self.writer = Writer1(self.path)
         self.writer.open()
         return self
+
+    def _single_file(self) -> bool:
+        """A ROS 2 path named like its storage file (`x.mcap`, `x.db3`): one file, no folder."""
+        return self.ros2 and self.path.suffix in (".mcap", ".db3")
+
+    def _folder(self) -> Path:
+        if not self._single_file():
+            return self.path
+        if self.path.exists():
+            raise FileExistsError(f"{self.path} exists already, not overwriting")
+        return self.path.with_name(f".{self.path.name}.{os.getpid()}.bag")
 
     def __exit__(
         self,
@@ -51,8 +68,14 @@ class BagWriter:
         trace: TracebackType | None,
     ) -> None:
         self.writer.close()
+        if self._single_file():  # the bag folder's one storage file becomes `path`
+            folder = self._folder()
+            if kind is None:
+                (storage,) = [p for p in folder.iterdir() if p.suffix == self.path.suffix]
+                os.replace(storage, self.path)
+            shutil.rmtree(folder, ignore_errors=True)
 
-    def _write(
+    def write_message(
         self, topic: str, msgtype: str, stamp_ns: int, message, log_ns: int | None = None
     ) -> None:
         """Serialize and write; the bag (receive) time is `log_ns`, by default the stamp."""
@@ -66,6 +89,12 @@ class BagWriter:
             data = self.store.serialize_ros1(message, msgtype)
         when = int(stamp_ns if log_ns is None else log_ns)
         self.writer.write(self.connections[topic], when, data)
+
+    def register(self, msg_text: str, msgtype: str) -> None:
+        """Add a message type from its .msg text (e.g. pose_graph_tools_msgs/msg/PoseGraphEdge)."""
+        from rosbags.typesys import get_types_from_msg
+
+        self.store.register(get_types_from_msg(msg_text, msgtype))
 
     def header(self, stamp_ns: int, frame_id: str):
         types = self.store.types
@@ -105,7 +134,7 @@ class BagWriter:
             data=np.ascontiguousarray(records).view(np.uint8).reshape(-1),
             is_dense=False,
         )
-        self._write(topic, "sensor_msgs/msg/PointCloud2", stamp_ns, message, log_ns)
+        self.write_message(topic, "sensor_msgs/msg/PointCloud2", stamp_ns, message, log_ns)
 
     def livox_custom(
         self, topic: str, stamp_ns: int, frame_id: str, timebase_ns: int, records: np.ndarray
@@ -130,7 +159,7 @@ class BagWriter:
             rsvd=np.zeros(3, np.uint8),
             points=points,
         )
-        self._write(topic, "livox_ros_driver/msg/CustomMsg", stamp_ns, message)
+        self.write_message(topic, "livox_ros_driver/msg/CustomMsg", stamp_ns, message)
 
     def _transform(self, stamp_ns: int, parent: str, child: str, pose: np.ndarray):
         from helios_lpr.geometry import pose_to_xyzquat
@@ -153,9 +182,9 @@ class BagWriter:
             transforms=[self._transform(stamp_ns, parent, child, pose)]
         )
         topic = "/tf_static" if static else "/tf"
-        self._write(topic, "tf2_msgs/msg/TFMessage", stamp_ns, message)
+        self.write_message(topic, "tf2_msgs/msg/TFMessage", stamp_ns, message)
 
-    def _geometry_pose(self, pose: np.ndarray):
+    def geometry_pose(self, pose: np.ndarray):
         from helios_lpr.geometry import pose_to_xyzquat
 
         types = self.store.types
@@ -170,16 +199,16 @@ class BagWriter:
     def pose_stamped(self, topic: str, stamp_ns: int, parent: str, pose: np.ndarray) -> None:
         """A geometry_msgs/PoseStamped (a pose in `parent`; the posed frame is not named)."""
         message = self.store.types["geometry_msgs/msg/PoseStamped"](
-            header=self.header(stamp_ns, parent), pose=self._geometry_pose(pose)
+            header=self.header(stamp_ns, parent), pose=self.geometry_pose(pose)
         )
-        self._write(topic, "geometry_msgs/msg/PoseStamped", stamp_ns, message)
+        self.write_message(topic, "geometry_msgs/msg/PoseStamped", stamp_ns, message)
 
     def odometry(
         self, topic: str, stamp_ns: int, parent: str, child: str, pose: np.ndarray
     ) -> None:
         """A nav_msgs/Odometry with the pose of `child` in `parent` (covariances and twist 0)."""
         types = self.store.types
-        geometry_pose = self._geometry_pose(pose)
+        geometry_pose = self.geometry_pose(pose)
         zero3 = types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
         message = types["nav_msgs/msg/Odometry"](
             header=self.header(stamp_ns, parent),
@@ -192,4 +221,4 @@ class BagWriter:
                 covariance=np.zeros(36),
             ),
         )
-        self._write(topic, "nav_msgs/msg/Odometry", stamp_ns, message)
+        self.write_message(topic, "nav_msgs/msg/Odometry", stamp_ns, message)

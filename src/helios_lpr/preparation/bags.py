@@ -165,8 +165,8 @@ def _bag_sources(
 
 
 def _sequence_name(path: Path) -> str:
-    stem = path.name.split(".")[0] if path.is_file() else path.name
-    return stem
+    """`Town01.mcap`, `Town01.bag`, a bag folder `Town01/` -> `Town01`."""
+    return path.name.split(".")[0]
 
 
 def _choose_topics(bag: Bag, topics: tuple[str, ...]) -> list[str]:
