@@ -38,6 +38,7 @@ float64[36] covariance
 """
 LOOPCLOSE, REJECTED_LOOPCLOSE = 1, 3
 LIO_SAM_TOPIC = "/lio_loop/loop_closure_detection"
+TRACK_COLORS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:gray", "tab:cyan")
 
 
 @dataclass(frozen=True)
@@ -195,9 +196,11 @@ def plot_closures(result: LoopResult, path: str | Path) -> Path:
     by_sequence: dict[str, list[np.ndarray]] = {}
     for (sequence, _), xy in positions.items():
         by_sequence.setdefault(sequence, []).append(xy)
-    for sequence, xys in by_sequence.items():
+    for index, (sequence, xys) in enumerate(by_sequence.items()):
         track = np.stack(xys)
-        axes.plot(track[:, 0], track[:, 1], ".-", markersize=2, linewidth=0.8, label=sequence)
+        color = TRACK_COLORS[index % len(TRACK_COLORS)]  # never the edges' green or red
+        axes.plot(track[:, 0], track[:, 1], ".-", color=color, markersize=2, linewidth=0.8,
+                  label=sequence)  # fmt: skip
     for closure in result.closures:
         a = positions.get((closure.query_sequence, closure.query_stamp_ns))
         b = positions.get((closure.match_sequence, closure.match_stamp_ns))
