@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from helios_lpr.io.bag_export import LIVOX_CUSTOM, driver_records
+from helios_lpr.io.bag_export import LIVOX_CUSTOM, driver_records, random_raw_records
 from helios_lpr.io.bag_writer import BagWriter
 from helios_lpr.io.bags import open_bag
-from helios_lpr.io.records import RECORD_DTYPES, TIME_FIELDS, write_records
+from helios_lpr.io.records import write_records
 
 STAMP_NS = 1_690_000_000_000_000_000
 # layout -> (raw HeLiPR layout it is made from, points per message)
@@ -44,21 +44,9 @@ LAYOUTS = {
 }
 
 
-def raw_records(fmt: str, n: int, rng: np.random.Generator) -> np.ndarray:
-    rec = np.zeros(n, RECORD_DTYPES[fmt])
-    for axis in "xyz":
-        rec[axis] = rng.uniform(-60, 60, n)
-    field, scale = TIME_FIELDS[fmt]
-    times = rng.uniform(0.0, 0.1, n) / scale
-    rec[field] = np.round(times) if rec[field].dtype.kind in "iu" else times
-    name = "reflectivity" if fmt in ("avia", "aeva29") else "intensity"
-    rec[name] = rng.integers(0, 256, n)
-    return rec
-
-
 def write_bag(path: Path, layout: str, messages: int, rng: np.random.Generator) -> np.ndarray:
     fmt, n = LAYOUTS[layout]
-    records = raw_records(fmt, n, rng)
+    records = random_raw_records(fmt, n, rng)
     with BagWriter(path, "mcap") as bag:
         for k in range(messages):
             stamp = STAMP_NS + k * 100_000_000

@@ -5,31 +5,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from helios_lpr.io.bag_export import LIVOX_CUSTOM, driver_records
+from helios_lpr.io.bag_export import LIVOX_CUSTOM, driver_records, random_raw_records
 from helios_lpr.io.bag_writer import BagWriter
-from helios_lpr.io.records import RECORD_DTYPES, TIME_FIELDS
+from helios_lpr.io.records import TIME_FIELDS
 
 STAMP_NS = 1_690_000_000_123_456_789
 
 
 def raw_records(fmt: str, rng: np.random.Generator, n: int = 700) -> np.ndarray:
     """Raw HeLiPR records with integer-valued intensities and times within one 100 ms sweep."""
-    rec = np.zeros(n, RECORD_DTYPES[fmt])
-    for axis in "xyz":
-        rec[axis] = rng.uniform(-40, 40, n)
-    field, scale = TIME_FIELDS[fmt]
-    times = rng.uniform(0.0, 0.1, n) / scale
-    rec[field] = np.round(times) if rec[field].dtype.kind in "iu" else times
-    for name in ("intensity", "reflectivity"):
-        if name in rec.dtype.names and not (fmt.startswith("aeva") and name == "intensity"):
-            rec[name] = rng.integers(0, 256, n)
-    for name in ("ring", "line", "line_index"):
-        if name in rec.dtype.names:
-            rec[name] = rng.integers(0, 6, n)
-    if fmt.startswith("aeva"):
-        rec["velocity"] = rng.normal(0, 1, n)
-        rec["intensity"] = rng.uniform(-70, -50, n)
-    return rec
+    return random_raw_records(fmt, n, rng)
 
 
 def write_cloud(

@@ -128,25 +128,21 @@ def test_tf_is_chained_from_the_lidar_frame_to_the_root_and_interpolated(tmp_pat
     assert np.linalg.norm(middle[:3, 3] - (expected[0, :3, 3] + expected[1, :3, 3]) / 2) < 1e-3
 
 
-def test_an_odometry_topic_is_carried_to_the_lidar_frame_through_tf_static(tmp_path):
-    bag = tmp_path / "Yard01"
-    stamps = _posed_bag(bag, "mcap", "odometry")
-    (source,) = discover_bags([bag], poses_topic="/odom")
+@pytest.mark.parametrize(
+    "kind, topic, storage", [("odometry", "/odom", "mcap"), ("pose", "/pose", "ros1")]
+)
+def test_a_pose_topic_gives_the_lidar_poses_an_odometry_through_tf_static(
+    tmp_path, kind, topic, storage
+):
+    # Odometry: base_link poses, carried to `velodyne` by /tf_static; PoseStamped: LiDAR poses
+    bag = tmp_path / ("Yard01.bag" if storage == "ros1" else "Yard01")
+    stamps = _posed_bag(bag, storage, kind)
+    (source,) = discover_bags([bag], poses_topic=topic)
     expected = np.stack([_drive_pose((s - STAMP_NS) * 1e-9) @ MOUNT for s in stamps])
     np.testing.assert_allclose(source.trajectory.poses, expected, atol=1e-9)
-    reports = prepare_bags(
-        [bag], tmp_path / "out", PrepareOptions(keyframe_m=0.0), poses_topic="/odom",
-        progress=False,
-    )  # fmt: skip
+    options = PrepareOptions(keyframe_m=0.0)
+    reports = prepare_bags([bag], tmp_path / "out", options, poses_topic=topic, progress=False)
     assert reports[0].keyframes == 4 and reports[0].undistorted
-
-
-def test_a_pose_stamped_topic_is_taken_as_the_lidar_pose(tmp_path):
-    bag = tmp_path / "Yard01.bag"
-    stamps = _posed_bag(bag, "ros1", "pose")
-    (source,) = discover_bags([bag], poses_topic="/pose")
-    expected = np.stack([_drive_pose((s - STAMP_NS) * 1e-9) @ MOUNT for s in stamps])
-    np.testing.assert_allclose(source.trajectory.poses, expected, atol=1e-9)
 
 
 def test_sensors_come_from_the_layout_then_the_frame_id_else_generic_with_a_note(tmp_path):

@@ -72,6 +72,30 @@ LIVOX_CUSTOM = "livox-custom"
 DEFAULT_LAYOUTS = {"Ouster": "ouster", "Velodyne": "velodyne", "Avia": LIVOX_CUSTOM, "Aeva": "aeva"}
 
 
+def random_raw_records(fmt: str, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Raw HeLiPR records of layout `fmt` for tests and benchmarks: x, y, z within 40 m, integer
+    intensities 0-255, firing times within one 100 ms sweep, channels 0-5 (Aeva: velocity and the
+    dB-like intensity too)."""
+    from helios_lpr.io.records import RECORD_DTYPES, TIME_FIELDS
+
+    rec = np.zeros(n, RECORD_DTYPES[fmt])
+    for axis in "xyz":
+        rec[axis] = rng.uniform(-40, 40, n)
+    field, scale = TIME_FIELDS[fmt]
+    times = rng.uniform(0.0, 0.1, n) / scale
+    rec[field] = np.round(times) if rec[field].dtype.kind in "iu" else times
+    for name in ("intensity", "reflectivity"):
+        if name in rec.dtype.names and not (fmt.startswith("aeva") and name == "intensity"):
+            rec[name] = rng.integers(0, 256, n)
+    for name in ("ring", "line", "line_index"):
+        if name in rec.dtype.names:
+            rec[name] = rng.integers(0, 6, n)
+    if fmt.startswith("aeva"):
+        rec["velocity"] = rng.normal(0, 1, n)
+        rec["intensity"] = rng.uniform(-70, -50, n)
+    return rec
+
+
 def _common(records: np.ndarray, fmt: str) -> dict[str, np.ndarray]:
     """xyz, raw-scale intensity, firing times (ns after the stamp) and channel of raw records."""
     from helios_lpr.io.records import TIME_FIELDS
