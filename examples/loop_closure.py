@@ -9,6 +9,10 @@ an rclpy sketch): one scan in metres and its stamp in, a loop closure or None ou
         --method solid --db /tmp/town.sqlite
     python examples/loop_closure.py runs/demo/data/test/Town01-Ouster --method helios-s \\
         --weights runs/demo/runs/helios-s --min-score 0.4
+    python examples/loop_closure.py --bag Yard01.mcap --bag Yard02.mcap --method solid
+
+A bag (`--bag`, the `bags` extra) is first prepared into benchmark folders (`helios prepare BAG`:
+one per LiDAR topic, poses from /tf; `--prepared` keeps them for a rerun), then streamed alike.
 """
 
 from __future__ import annotations
@@ -64,7 +68,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("folders", nargs="+", type=Path, help="benchmark folders, streamed in turn")
+    parser.add_argument("folders", nargs="*", type=Path, help="benchmark folders, streamed in turn")
+    parser.add_argument("--bag", action="append", type=Path, default=[], help="ROS bag(s)")
+    parser.add_argument("--prepared", type=Path, help="where bags are prepared (default: temp)")
     parser.add_argument("--db", type=Path, help="database file (default: a temporary one)")
     parser.add_argument("--method", default="solid", help="solid, scancontext, helios-s, ...")
     parser.add_argument("--weights", help="checkpoint or run folder (models)")
@@ -72,11 +78,18 @@ def main() -> None:
     parser.add_argument("--min-score", type=float, default=0.4, help="fitness to accept")
     parser.add_argument("--exclude-recent-s", type=float, default=30.0)
     args = parser.parse_args()
+    if not args.folders and not args.bag:
+        parser.error("give benchmark folders or --bag")
     with tempfile.TemporaryDirectory() as tmp:
+        folders = list(args.folders)
+        if args.bag:
+            from helios_lpr.preparation.bags import benchmark_folders
+
+            folders += benchmark_folders(args.bag, args.prepared or Path(tmp) / "prepared")
         path = args.db or Path(tmp) / "places.sqlite"
         with PlaceDatabase.open(path, method=args.method, weights=args.weights) as db:
             closer = LoopCloser(db, args.k, args.min_score, args.exclude_recent_s)
-            for folder in args.folders:
+            for folder in folders:
                 seq = load_sequence(folder)
                 for row in np.argsort(seq.timestamps_ns, kind="stable"):
                     stamp_s = int(seq.timestamps_ns[row]) / 1e9

@@ -74,3 +74,23 @@ def test_loops_refuses_an_unknown_output_format_in_one_line(two_sessions, tmp_pa
     )
     assert result.exit_code == 2 and "c.txt: unknown closure format" in result.output
     assert not (tmp_path / "db.sqlite").exists()
+
+
+def test_places_add_and_query_take_bags_prepared_into_the_databases_folder(two_sessions, tmp_path):
+    import json
+
+    _, bags = two_sessions
+    db = tmp_path / "map.sqlite"
+    added = CliRunner().invoke(
+        app, ["places", "add", str(db), str(bags[0]), "--method", "solid", "--no-progress"]
+    )
+    assert added.exit_code == 0, added.output
+    prepared = list_sequences(tmp_path / "map_prepared")
+    assert [s.name for s in prepared] == ["Town01-Velodyne"]
+    assert f"added {len(prepared[0])} scans" in added.output
+    query = ["places", "query", str(db), str(bags[1]), "--json", str(tmp_path / "q.json")]
+    result = CliRunner().invoke(app, [*query, "--no-progress"])
+    assert result.exit_code == 0, result.output
+    queries = json.loads((tmp_path / "q.json").read_text())["queries"]
+    town02 = [s for s in list_sequences(tmp_path / "map_prepared") if s.name == "Town02-Velodyne"]
+    assert len(queries) == len(town02[0]) and all(q["matches"] for q in queries)

@@ -51,13 +51,14 @@ def loops_cmd(
     from helios_lpr.io.bags import BagError
     from helios_lpr.places import PlaceDatabase
     from helios_lpr.places.loops import SUFFIXES, find_loops, plot_closures, write_closures
+    from helios_lpr.preparation.bags import benchmark_folders
 
     bad = [str(p) for p in outputs if p.suffix not in SUFFIXES]
     if bad:
         fail(f"{bad[0]}: unknown closure format; use one of {', '.join(SUFFIXES)}")
     try:
-        folders = _folders(inputs, prepared or database.with_name(database.stem + "_prepared"),
-                           tuple(topic), poses_topic, odometry, progress)  # fmt: skip
+        root = prepared or database.with_name(database.stem + "_prepared")
+        folders = benchmark_folders(inputs, root, tuple(topic), poses_topic, odometry, progress)
         new = not database.is_file()
         with PlaceDatabase.open(database, (method or "helios-s") if new else method, weights) as db:
             with tqdm(desc="loops", unit="scan", disable=not progress) as bar:
@@ -73,19 +74,3 @@ def loops_cmd(
         f"{len(result.vertices)} scans, {verified} verified closures, "
         f"{len(result.closures) - verified} rejected; wrote {', '.join(map(str, outputs))}"
     )
-
-
-def _folders(inputs, root, topics, poses_topic, odometry, progress) -> list[Path]:
-    """Benchmark folders of the inputs: bags prepared into `root` (resumable), folders as given."""
-    from helios_lpr.io.bags import is_bag
-    from helios_lpr.preparation.bags import prepare_bags
-
-    folders = []
-    for path in inputs:
-        if is_bag(path):
-            reports = prepare_bags([path], root, topics=topics, poses_topic=poses_topic,
-                                   odometry=odometry, progress=progress)  # fmt: skip
-            folders.extend(root / r.folder for r in reports)
-        else:
-            folders.append(path)
-    return folders

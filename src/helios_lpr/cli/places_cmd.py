@@ -29,10 +29,21 @@ def _scans(folder: Path):
         yield int(row), seq.scan_paths[row], int(seq.timestamps_ns[row]) / 1e9, pose
 
 
+def _bag_folders(database: Path, inputs: list[Path], topics: list[str]) -> list[Path]:
+    """Bags among `inputs` prepared into `<db stem>_prepared/` (their LiDAR folders); folders
+    are kept as given."""
+    from helios_lpr.preparation.bags import benchmark_folders
+
+    root = database.with_name(database.stem + "_prepared")
+    return benchmark_folders(inputs, root, tuple(topics))
+
+
 @places_app.command("add")
 def add_cmd(
     database: Path = typer.Argument(..., help="SQLite file of the database (created if missing)."),
-    folders: list[Path] = typer.Argument(..., help="<Place><NN>-<Sensor> benchmark folders."),
+    folders: list[Path] = typer.Argument(
+        ..., help="<Place><NN>-<Sensor> benchmark folders, or ROS bags (prepared first)."
+    ),
     method: str | None = typer.Option(
         None,
         "--method",
@@ -45,9 +56,11 @@ def add_cmd(
     clouds: bool = typer.Option(
         True, "--clouds/--no-clouds", help="Keep downsampled clouds for --verify queries."
     ),
+    topic: list[str] = typer.Option([], "--topic", help="Bags: LiDAR topic(s)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
-    """Describe every scan of the folders (time order) and add it, named by its folder.
+    """Describe every scan of the folders (time order) and add it, named by its folder. Bags are
+    prepared into <db>_prepared/ first (`helios prepare`, resumable), their keyframes streamed.
 
     Scans already in the database (same folder and stamp) are skipped, so a stopped add resumes.
 
@@ -55,7 +68,8 @@ def add_cmd(
       helios places add map.sqlite data/test/Town01-Ouster data/test/Town01-Aeva --method solid\n
       helios places add map.sqlite data/test/Town02-Ouster   (the recorded method)\n
       helios places add map.sqlite runs/demo/data/test/Town01-Ouster --method helios-s
-      --weights runs/demo/runs/helios-s
+      --weights runs/demo/runs/helios-s\n
+      helios places add map.sqlite Yard01.mcap --topic /ouster/points --method solid
     """
     from tqdm import tqdm
 
@@ -63,6 +77,7 @@ def add_cmd(
     from helios_lpr.places import PlaceDatabase
 
     try:
+        folders = _bag_folders(database, folders, topic)
         items = [(f.name, item) for f in folders for item in _scans(f)]
         with PlaceDatabase.open(database, method=method, weights=weights) as db:
             have = db.known_stamps()
@@ -100,16 +115,20 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
 @places_app.command("query")
 def query_cmd(
     database: Path = typer.Argument(..., help="SQLite file of an existing place database."),
-    folder: Path = typer.Argument(..., help="<Place><NN>-<Sensor> folder whose scans query it."),
+    folder: Path = typer.Argument(
+        ..., help="<Place><NN>-<Sensor> folder whose scans query it, or a ROS bag (prepared first)."
+    ),
     json_out: Path = typer.Option(..., "--json", help="Write the matches of every scan here."),
     k: int = typer.Option(5, "-k", "--k", help="Places per query."),
     exclude_recent_s: float = typer.Option(
         30.0, "--exclude-recent-s", help="Skip the folder's own places newer than t - this."
     ),
     verify: bool = typer.Option(False, "--verify", help="GICP-verify and re-rank the k places."),
+    topic: list[str] = typer.Option([], "--topic", help="Bags: LiDAR topic(s)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
-    """Query the database with every scan of a folder (time order); matches go to --json.
+    """Query the database with every scan of a folder (time order); matches go to --json. A bag is
+    prepared into <db>_prepared/ first; each of its LiDAR folders queries in turn.
 
     A folder that is itself in the database does not match its own last --exclude-recent-s
     seconds (loop closure within a drive). OUT.json = {"database", "method", "queries": [{"row",
@@ -131,15 +150,17 @@ def query_cmd(
         if k < 1:
             raise ValueError(f"-k must be >= 1, got {k}")
         results = []
+        folders = _bag_folders(database, [folder], topic)
+        scans = [(f.name, item) for f in folders for item in _scans(f)]
         with PlaceDatabase.open(database, method=None) as db:
-            for row, path, stamp_s, _ in tqdm(
-                list(_scans(folder)), desc="query", unit="scan", disable=not progress
+            for name, (row, path, stamp_s, _) in tqdm(
+                scans, desc="query", unit="scan", disable=not progress
             ):
                 matches = db.query(
                     load_scan(path, "benchmark"),
                     k=k,
                     exclude_recent_s=exclude_recent_s,
-                    sequence=folder.name,
+                    sequence=name,
                     verify=verify,
                     stamp_s=stamp_s,
                 )

@@ -313,3 +313,26 @@ def prepare_bags(
 
     sources = discover_bags(bags, topics, sensor, poses_topic, sequence, odometry)
     return prepare_sources(sources, out, options, workers, progress)
+
+
+def benchmark_folders(
+    inputs: Sequence[str | Path],
+    root: str | Path,
+    topics: Sequence[str] = (),
+    poses_topic: str | None = None,
+    odometry: str | None = None,
+    progress: bool = False,
+) -> list[Path]:
+    """Benchmark folders for `inputs` in order: a bag is prepared into `root` (resumable: a rerun
+    reuses its folders) and gives its folders, sorted; anything else is taken as a folder."""
+    from helios_lpr.io.bags import is_bag
+
+    folders: list[Path] = []
+    for path in inputs:
+        if is_bag(path):
+            reports = prepare_bags([path], root, topics=topics, poses_topic=poses_topic,
+                                   progress=progress, odometry=odometry)  # fmt: skip
+            folders.extend(Path(root) / report.folder for report in reports)
+        else:
+            folders.append(Path(path))
+    return folders
