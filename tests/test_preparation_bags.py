@@ -50,8 +50,9 @@ def test_a_bag_of_a_simulated_drive_prepares_to_the_raw_trees_keyframes_and_poin
     bag = tmp_path / ("Town01.bag" if storage == "ros1" else "Town01")
     write_raw_sequence_bag(simulated_raw / "Town01", bag, storage)
     prepare(simulated_raw, tmp_path / "from_raw", progress=False)
+    workers = ["--workers", "2"] if storage == "ros1" else []  # bag sources go to processes
     result = CliRunner().invoke(
-        app, ["prepare", str(bag), "--out", str(tmp_path / "from_bag"), "--no-progress"]
+        app, ["prepare", str(bag), "--out", str(tmp_path / "from_bag"), "--no-progress", *workers]
     )
     assert result.exit_code == 0, result.output
     assert "Town01-Avia: 3 keyframes of 3 scans, undistorted, written" in result.output

@@ -41,6 +41,7 @@ PARTIAL = ".partial"
 FORMAT_VERSION = 2  # 2: prepare.json records `source_fingerprint`
 SWEEP_TOLERANCE = 1.5  # firing times within this many scan periods of the stamp
 MIN_PERIOD_S = 0.05
+MAX_PERIOD_S = 0.2  # 5 Hz: LiDARs sweep in at most this, however sparse the scans kept
 MIN_POINTS = 8
 
 
@@ -290,12 +291,12 @@ def _scan_period_s(stamps_ns: np.ndarray) -> float:
 
 def check_firing_times(times_s: np.ndarray, period_s: float, where: str) -> None:
     """Refuse firing times outside about one sweep around the stamp: [-1.5, +1.5] x the scan
-    period, spanning at most 1.5 periods (absolute seconds, milliseconds or a shifted clock
-    would otherwise move the cloud by metres while reporting "undistorted")."""
+    period (clipped to 0.05-0.2 s), spanning at most that (absolute seconds, milliseconds or a
+    shifted clock would otherwise move the cloud by metres while reporting "undistorted")."""
     if len(times_s) == 0:
         return
     low, high = float(np.min(times_s)), float(np.max(times_s))
-    limit = SWEEP_TOLERANCE * max(period_s, MIN_PERIOD_S)
+    limit = SWEEP_TOLERANCE * min(max(period_s, MIN_PERIOD_S), MAX_PERIOD_S)
     if low < -limit or high > limit or high - low > limit:
         raise ValueError(
             f"{where}: per-point firing times run from {low:.6g} s to {high:.6g} s after the "
