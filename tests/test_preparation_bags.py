@@ -166,6 +166,29 @@ def test_sensors_come_from_the_layout_then_the_frame_id_else_generic_with_a_note
     assert velodyne.folder_name == "Yard01-Velodyne" and velodyne.note == ""
 
 
+def test_kiss_icp_odometry_gives_poses_when_the_bag_has_none(tmp_path):
+    pytest.importorskip("kiss_icp")
+    from helios_lpr.io.poses import load_helipr_gt
+    from helios_lpr.simulation import simulate
+    from helios_lpr.simulation.presets import DatasetSpec, PlaceSpec
+
+    spec = DatasetSpec("odometry", (PlaceSpec("test", "Yard", "town", 1, 20.0, 110.0),),
+                       sensors=("Velodyne",), keyframe_m=0.05)  # fmt: skip (every 10 Hz frame)
+    root = simulate(spec, tmp_path / "sim", progress=False, write_raw=True)
+    bag = tmp_path / "Yard01.mcap"
+    write_raw_sequence_bag(root / "raw" / "Yard01", bag, "mcap")
+    (source,) = discover_bags([bag], odometry="kiss-icp")
+    gt_stamps, gt_poses = load_helipr_gt(root / "raw" / "Yard01" / "LiDAR_GT" / "Velodyne_gt.txt")
+    truth = dict(zip(gt_stamps.tolist(), gt_poses, strict=True))
+    true = np.stack([truth[int(s)] for s in source.trajectory.stamps_ns])
+    true = np.linalg.inv(true[0]) @ true  # (K, 4, 4) in the first scan's frame, as kiss-icp's
+    length_m = np.linalg.norm(np.diff(true[:, :3, 3], axis=0), axis=1).sum()
+    error_xy_m = np.linalg.norm(source.trajectory.poses[-1, :2, 3] - true[-1, :2, 3])
+    assert length_m > 15.0 and error_xy_m < 0.03 * length_m
+    result = _cli(bag, tmp_path / "out", "--odometry", "kiss-icp")
+    assert result.exit_code == 0 and "Yard01-Velodyne" in result.output, result.output
+
+
 # --------------------------------------------------------------------------------- bad input
 def _cli(bag, out, *extra):
     arguments = ["prepare", str(bag), "--out", str(out), "--no-progress", *extra]

@@ -151,16 +151,16 @@ def _bag_sources(
                 f"({', '.join(chosen)}); pick one with --topic"
             )
         infos = [_read_topic(bag, name) for name in chosen]
+        sensors = [_sensor_of(info, sensor) for info in infos]  # (name, note) per topic
+        _refuse_shared_sensors(path, [i.name for i in infos], [name for name, _ in sensors])
         tf = None
         out = []
-        for info in infos:
-            name, note = _sensor_of(info, sensor)
+        for info, (name, note) in zip(infos, sensors, strict=True):
             if odometry is not None:
                 trajectory = _odometry_trajectory(bag, info)
             else:
                 trajectory, tf = _trajectory(bag, info, poses_topic, tf)
             out.append(_source(path, sequence, name, note, info, trajectory))
-    _refuse_shared_sensors(path, out)
     return out
 
 
@@ -284,14 +284,14 @@ def _files(path: Path) -> list[Path]:
     return found
 
 
-def _refuse_shared_sensors(path: Path, sources: list[BagSource]) -> None:
+def _refuse_shared_sensors(path: Path, topics: list[str], sensors: list[str]) -> None:
     by_sensor: dict[str, list[str]] = {}
-    for source in sources:
-        by_sensor.setdefault(source.sensor, []).append(source.topic)
-    for sensor, topics in by_sensor.items():
-        if len(topics) > 1:
+    for topic, sensor in zip(topics, sensors, strict=True):
+        by_sensor.setdefault(sensor, []).append(topic)
+    for sensor, claimed in by_sensor.items():
+        if len(claimed) > 1:
             raise ValueError(
-                f"{path}: topics {', '.join(topics)} both claim sensor {sensor}; prepare them one "
+                f"{path}: topics {', '.join(claimed)} both claim sensor {sensor}; prepare them one "
                 "at a time with --topic T --sensor NAME"
             )
 
