@@ -219,11 +219,15 @@ def _velodyne_bag(path, storage="mcap", stamps=(0, 1, 2), topics=("/velodyne_poi
                 write_cloud(bag, topic, records, "velodyne", "velodyne", stamp, "velodyne")
 
 
-def test_a_truncated_bag_is_refused_in_one_line(tmp_path):
-    bag = tmp_path / "Yard01.bag"
-    _velodyne_bag(bag, "ros1")
-    bag.write_bytes(bag.read_bytes()[:-5000])
-    _assert_refused(_cli(bag, tmp_path / "out"), tmp_path / "out", "Yard01.bag")
+@pytest.mark.parametrize("name, storage", [("Yard01.bag", "ros1"), ("Yard01.mcap", "mcap"),
+                                           ("Yard01.db3", "sqlite3")])  # fmt: skip
+@pytest.mark.parametrize("keep", [0.5, 0.98])
+def test_a_truncated_bag_is_refused_in_one_line(tmp_path, name, storage, keep):
+    bag = tmp_path / name
+    _velodyne_bag(bag, storage)
+    data = bag.read_bytes()
+    bag.write_bytes(data[: int(len(data) * keep)])
+    _assert_refused(_cli(bag, tmp_path / "out"), tmp_path / "out", name)
 
 
 def test_a_bag_without_a_point_cloud_lists_its_topics(tmp_path):
