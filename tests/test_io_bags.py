@@ -134,3 +134,43 @@ def test_split_ros1_bags_in_a_folder_read_as_one_recording(tmp_path):
                 write_cloud(bag, "/os/points", records, "ouster", "ouster", stamp)
     clouds = read_clouds(tmp_path / "Town01")
     assert [c.stamp_ns for c in clouds] == [STAMP_NS + k * 10**8 for k in range(4)]
+
+
+def test_a_real_ouster_frame_as_an_organised_native_cloud_decodes_like_the_pcap_reader(
+    tmp_path, real_file
+):
+    from helios_lpr.io.ouster_pcap import (
+        decode_packets,
+        load_ouster_pcap,
+        pixels_to_points,
+        read_metadata,
+        udp_payloads,
+    )
+
+    pcap = real_file("ouster/OS-2-128-U1_v2.3.0_1024x10.pcap")
+    json_path = real_file("ouster/OS-2-128-U1_v2.3.0_1024x10.json")
+    meta = read_metadata(json_path)
+    packets = [p for port, p in udp_payloads(pcap) if port == meta.lidar_port]
+    images = decode_packets(packets, meta, str(pcap))  # (B, C) each
+    xyz = pixels_to_points(images["range_mm"], meta).astype(np.float32)  # (B, C, 3)
+    xyz[images["range_mm"] == 0] = np.nan  # no return: NaN, as drivers publish it
+    b, c = images["range_mm"].shape
+    from helios_lpr.io.bag_export import LAYOUTS
+
+    records = np.zeros((b, c), LAYOUTS["ouster-native"])  # organised: height B, width C
+    for axis, name in enumerate("xyz"):
+        records[name] = xyz[..., axis]
+    records["t"] = np.arange(c)[None, :] * (100_000_000 // c)  # column firing times (ns)
+    records["signal"] = np.minimum(images["signal"], 65535)
+    records["range"] = images["range_mm"]
+    path = tmp_path / "os.mcap"
+    with BagWriter(path, "mcap") as bag:
+        bag.pointcloud2("/ouster/points", STAMP_NS, "os_sensor", records)  # as ouster-ros does
+    (cloud,) = read_clouds(path)
+    reference = load_ouster_pcap(pcap, json_path)  # (N, 4) column-major order
+    assert len(reference) == 119_682
+    points, times = cloud.points, cloud.times_s  # row-major (beam, column)
+    assert cloud.driver.name == "ouster-native" and len(points) == len(reference)
+    order = np.lexsort(reference.T[::-1])
+    np.testing.assert_allclose(points[np.lexsort(points.T[::-1])], reference[order], atol=1e-5)
+    assert 0.0 <= times.min() and times.max() < 0.1

@@ -112,9 +112,9 @@ class BagWriter:
         records: np.ndarray,
         log_ns: int | None = None,
     ) -> None:
-        """One unorganised cloud (height 1) whose field table is the structured dtype of
-        `records` (names, offsets, types; little-endian; itemsize = point_step); bag time
-        `log_ns` (default: the header stamp)."""
+        """One cloud whose field table is the structured dtype of `records` (names, offsets,
+        types; little-endian; itemsize = point_step): (N,) records give an unorganised cloud
+        (height 1), (H, W) an organised one; bag time `log_ns` (default: the header stamp)."""
         types = self.store.types
         field_type = types["sensor_msgs/msg/PointField"]
         fields = []
@@ -123,14 +123,15 @@ class BagWriter:
             code = _DATATYPES[f"{kind.kind}{kind.itemsize}"]
             fields.append(field_type(name=name, offset=offset, datatype=code, count=1))
         step = records.dtype.itemsize
+        height, width = records.shape if records.ndim == 2 else (1, len(records))
         message = types["sensor_msgs/msg/PointCloud2"](
             header=self.header(stamp_ns, frame_id),
-            height=1,
-            width=len(records),
+            height=height,
+            width=width,
             fields=fields,
             is_bigendian=False,
             point_step=step,
-            row_step=step * len(records),
+            row_step=step * width,
             data=np.ascontiguousarray(records).view(np.uint8).reshape(-1),
             is_dense=False,
         )
