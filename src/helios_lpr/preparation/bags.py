@@ -22,12 +22,18 @@ import hashlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from helios_lpr.io.bag_poses import TfTree
 from helios_lpr.io.bags import Bag, BagError, bag_paths, open_bag
+from helios_lpr.io.pointcloud2 import Driver
 from helios_lpr.preparation.sources import trajectory_hash
 from helios_lpr.preparation.undistort import Trajectory
+
+if TYPE_CHECKING:  # pragma: no cover
+    from helios_lpr.preparation.pipeline import PrepareOptions, SequenceReport
 
 UNKNOWN_SENSOR = "Lidar"
 # lower-case frame-id keywords -> sensor token (first match wins)
@@ -103,7 +109,7 @@ class _Topic:
     name: str
     stamps_ns: np.ndarray
     frame_id: str
-    driver: object
+    driver: Driver
 
 
 def discover_bags(
@@ -220,10 +226,10 @@ def _sensor_of(info: _Topic, sensor: str | None) -> tuple[str, str]:
 
 
 def _trajectory(
-    bag: Bag, info: _Topic, poses_topic: str | None, tf
-) -> tuple[Trajectory, object]:
+    bag: Bag, info: _Topic, poses_topic: str | None, tf: TfTree | None
+) -> tuple[Trajectory, TfTree | None]:
     """Sensor -> world poses of the topic's frame; the TF tree is read once per bag."""
-    from helios_lpr.io.bag_poses import TfTree, topic_poses
+    from helios_lpr.io.bag_poses import topic_poses
 
     has_tf = any(t in bag.topics() for t in ("/tf", "/tf_static"))
     if tf is None and has_tf:
@@ -299,7 +305,7 @@ def _refuse_shared_sensors(path: Path, topics: list[str], sensors: list[str]) ->
 def prepare_bags(
     bags: Sequence[str | Path],
     out: str | Path,
-    options=None,
+    options: PrepareOptions | None = None,
     topics: Sequence[str] = (),
     sensor: str | None = None,
     poses_topic: str | None = None,
@@ -307,7 +313,7 @@ def prepare_bags(
     workers: int = 1,
     progress: bool = True,
     odometry: str | None = None,
-) -> list:
+) -> list[SequenceReport]:
     """`helios prepare BAG...`: `discover_bags`, then the raw-tree pipeline (`prepare_sources`)."""
     from helios_lpr.preparation.pipeline import prepare_sources
 

@@ -11,7 +11,8 @@ Resumable: a folder is written under `ROOT/.partial/`, checked with `io.load_seq
 `prepare.json` and only then renamed to `ROOT/<Place><NN>-<Sensor>` (one atomic rename), so an
 interrupted run leaves no folder that looks finished, and a rerun removes the work folders of
 processes that no longer run. A rerun skips the folders whose `prepare.json` records the same
-options and the same source (`fingerprint()`: scan names and sizes, a hash of the poses) and
+options and the same source (`fingerprint()`: scan names and sizes, the bytes of the first and
+last scans, a hash of the poses; for bags the files, topic, stamps and poses) and
 refuses a folder without one, with other options or from a source that changed since.
 
 Firing times are range-checked (`check_firing_times`): offsets beyond about one sweep are refused
@@ -65,6 +66,7 @@ class ScanSource(Protocol):
     ) -> Iterator[tuple[np.ndarray, np.ndarray | None, str]]: ...
 
     def fingerprint(self) -> dict: ...
+
 
 @dataclass(frozen=True)
 class PrepareOptions:
