@@ -132,7 +132,7 @@ def test_tf_is_chained_from_the_lidar_frame_to_the_root_and_interpolated(tmp_pat
 @pytest.mark.parametrize(
     "kind, topic, storage", [("odometry", "/odom", "mcap"), ("pose", "/pose", "ros1")]
 )
-def test_a_pose_topic_gives_the_lidar_poses_an_odometry_through_tf_static(
+def test_a_pose_topic_gives_the_lidar_poses_odometry_through_tf_static(
     tmp_path, kind, topic, storage
 ):
     # Odometry: base_link poses, carried to `velodyne` by /tf_static; PoseStamped: LiDAR poses
