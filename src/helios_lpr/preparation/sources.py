@@ -10,11 +10,15 @@
 (PROTOCOL.md 2 and 3.) MulRan and NCLT poses are turned into sensor poses with the extrinsics of
 PROTOCOL.md 3; their records carry no firing times, so those scans are not undistorted. NCLT dates
 are numbered in sorted order (`NCLT01` = the earliest); the date is kept in each folder's
-`prepare.json`. RAW may be one sequence folder or a folder of sequence folders.
+`prepare.json`, and dates prepared earlier into the same root keep their numbers (new dates come
+after them, so a date prepared later may get a higher number than a later date). RAW may be one
+sequence folder or a folder of sequence folders.
 """
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,12 +51,56 @@ class RawSource:
     trajectory: Trajectory
     timed: bool
     livox: bool
+    note: str = ""  # said once in the report (e.g. an unknown sensor's generic preprocessing)
+
+    @property
+    def origin(self) -> str:
+        """Where the scans come from (prepare.json `source`, error messages)."""
+        return str(self.scan_paths[0].parent)
+
+    def read_timed(
+        self, indices: Sequence[int]
+    ) -> Iterator[tuple[np.ndarray, np.ndarray | None, str]]:
+        """(points, firing times s or None, file name) of the scans at `indices`, in that order."""
+        for i in indices:
+            path = self.scan_paths[i]
+            yield (*read_timed_points(path, self.fmt), str(path))
+
+    def fingerprint(self) -> dict:
+        """What the output depends on in the source: scan names and sizes, the bytes of the first
+        and last scans, the poses (hashes; reading every scan would cost a full pass)."""
+        sizes = [p.stat().st_size for p in self.scan_paths]
+        names = "\n".join(p.name for p in self.scan_paths)
+        edges = hashlib.sha256()
+        for path in dict.fromkeys([self.scan_paths[0], self.scan_paths[-1]]):  # in order, once
+            edges.update(path.read_bytes())
+        return {
+            "edge_scans_sha256": edges.hexdigest(),
+            "scans": len(self.scan_paths),
+            "names_sha256": hashlib.sha256(names.encode()).hexdigest(),
+            "bytes": int(sum(sizes)),
+            "sizes_sha256": hashlib.sha256(np.array(sizes, np.int64).tobytes()).hexdigest(),
+            "poses_sha256": trajectory_hash(self.trajectory),
+        }
+
+
+def trajectory_hash(trajectory: Trajectory) -> str:
+    """sha256 of the pose stamps and values (a moved or re-timed ground truth changes it)."""
+    digest = hashlib.sha256(np.ascontiguousarray(trajectory.stamps_ns, np.int64).tobytes())
+    digest.update(np.ascontiguousarray(trajectory.poses, np.float64).tobytes())
+    return digest.hexdigest()
 
 
 def discover(
-    raw: str | Path, dataset: str = "helipr", sensors: tuple[str, ...] | None = None
+    raw: str | Path,
+    dataset: str = "helipr",
+    sensors: tuple[str, ...] | None = None,
+    numbered: dict[str, int] | None = None,
 ) -> list[RawSource]:
     """Every sensor of every drive under `raw` (sorted by output folder name).
+
+    numbered (NCLT): dates already prepared -> their NCLT number (`nclt_numbers` of the output
+    root); they keep it, and new dates take the next numbers in date order.
 
     Raises ValueError naming the folder or file when nothing is found, a ground-truth file is
     missing, or a name does not map to `<Place><NN>-<Sensor>`.
@@ -60,11 +108,17 @@ def discover(
     raw = Path(raw)
     if not raw.is_dir():
         raise ValueError(f"{raw}: not a directory")
-    finders = {"helipr": _helipr, "mulran": _mulran, "nclt": _nclt}
+    finders = {"helipr": _helipr, "mulran": _mulran, "nclt": lambda r: _nclt(r, numbered or {})}
     if dataset not in finders:
         raise ValueError(f"unknown raw dataset {dataset!r}; known: {', '.join(DATASETS)}")
     found = sorted(finders[dataset](raw), key=lambda s: s.folder_name)
     if sensors:
+        unknown = sorted(set(sensors) - set(_known_sensors(dataset)))
+        if unknown:
+            raise ValueError(
+                f"unknown sensor {', '.join(unknown)} for {dataset}; known: "
+                f"{', '.join(_known_sensors(dataset))}"
+            )
         found = [s for s in found if s.sensor in sensors]
     if not found:
         wanted = f" for sensors {', '.join(sensors)}" if sensors else ""
@@ -72,6 +126,12 @@ def discover(
             f"{raw}: no {dataset} raw sequences{wanted} (layouts: see `helios prepare --help`)"
         )
     return found
+
+
+def _known_sensors(dataset: str) -> tuple[str, ...]:
+    from helios_lpr.sensors.extrinsics import HELIPR_SENSORS
+
+    return {"helipr": HELIPR_SENSORS, "mulran": ("OS1",), "nclt": ("HDL32",)}[dataset]
 
 
 def _sequence_dirs(raw: Path, has) -> list[Path]:
@@ -103,7 +163,13 @@ def _stamped_scans(folder: Path, scale_ns: int = 1) -> tuple[list[Path], np.ndar
     odd = [p.name for p in paths if not p.stem.isdigit()]
     if odd:
         raise ValueError(f"{folder}: {len(odd)} scan names are not integer stamps ({odd[:3]})")
-    stamps = np.array([int(p.stem) * scale_ns for p in paths], np.int64)
+    values = [int(p.stem) * scale_ns for p in paths]
+    too_big = [p.name for p, v in zip(paths, values, strict=True) if v >= 2**63]
+    if too_big:
+        raise ValueError(
+            f"{folder}: scan name {too_big[0]} is not a stamp that fits 64-bit nanoseconds"
+        )
+    stamps = np.array(values, np.int64)
     order = np.argsort(stamps, kind="stable")
     return [paths[i] for i in order], stamps[order]
 
@@ -177,10 +243,39 @@ def _mulran(raw: Path) -> list[RawSource]:
     return out
 
 
-def _nclt(raw: Path) -> list[RawSource]:
+def nclt_numbers(out: str | Path) -> dict[str, int]:
+    """Date -> NN of the `NCLT<NN>-HDL32` folders already prepared under `out` (their
+    prepare.json records the date as `sequence`)."""
+    import json
+
+    numbers = {}
+    for marker in sorted(Path(out).glob("NCLT[0-9][0-9]-HDL32/prepare.json")):
+        try:
+            date = json.loads(marker.read_text()).get("sequence")
+        except (OSError, ValueError):
+            continue  # the folder check of `prepare` names the unreadable file
+        if isinstance(date, str):
+            numbers[date] = int(marker.parent.name[4:6])
+    return numbers
+
+
+def _nclt_numbering(dates: list[Path], numbered: dict[str, int]) -> list[tuple[int, Path]]:
+    """Known dates keep their number; new ones follow the highest in date order."""
+    following = max(numbered.values(), default=0) + 1
+    out = []
+    for seq in dates:  # sorted by name = by date
+        if seq.name in numbered:
+            out.append((numbered[seq.name], seq))
+        else:
+            out.append((following, seq))
+            following += 1
+    return out
+
+
+def _nclt(raw: Path, numbered: dict[str, int]) -> list[RawSource]:
     out = []
     dates = _sequence_dirs(raw, lambda p: (p / "velodyne_sync").is_dir())
-    for number, seq in enumerate(dates, start=1):
+    for number, seq in _nclt_numbering(dates, numbered):
         folder = seq / "velodyne_sync"
         gt_name = f"groundtruth_{seq.name}.csv"
         candidates = [seq / gt_name, seq.parent / gt_name]
@@ -243,3 +338,20 @@ def _pose(translation_m: tuple[float, ...], rpy_deg: tuple[float, ...]) -> np.nd
     pose[:3, :3] = Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix()
     pose[:3, 3] = translation_m
     return pose
+
+
+def read_timed_points(path: Path, fmt: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N, 4) float32 points as `io.load_scan` returns them and (N,) firing times in s after the
+    stamp (None for layouts without times). Records with NaN/inf are dropped from both."""
+    from helios_lpr.io.records import TIME_FIELDS, load_records, resolve_format
+    from helios_lpr.io.scans import finite_rows, records_to_points
+
+    layout = resolve_format(path, fmt)
+    records = load_records(path, layout)
+    points = records_to_points(records, layout)
+    if layout not in TIME_FIELDS:
+        return np.compress(finite_rows(points), points, axis=0), None
+    field, scale = TIME_FIELDS[layout]
+    times = records[field].astype(np.float64) * scale
+    keep = finite_rows(points) & np.isfinite(times)
+    return points[keep], times[keep]
