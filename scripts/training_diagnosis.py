@@ -24,6 +24,11 @@ statistics estimated on training scans) on one place of a split:
 
     python scripts/training_diagnosis.py network --data runs/demo/data --split train \\
         --place Campus --network runs/A/last.safetensors --network init:0 --out diag.json
+
+``curves``: a metrics.csv column of several runs against the optimiser steps (a PNG):
+
+    python scripts/training_diagnosis.py curves --run "recipe=runs/C" \\
+        --run "running averages=runs/C:train_ar1_ema" --reference "Scan Context=0.606" --png c.png
 """
 
 from __future__ import annotations
@@ -322,6 +327,42 @@ def cmd_network(args: argparse.Namespace) -> dict:
     return report
 
 
+def cmd_curves(args: argparse.Namespace) -> dict:
+    """One panel per metric: the metric of every run (label=RUN or label=RUN:column) against the
+    optimiser steps, with reference lines (name=value)."""
+    import csv
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.5, 4.2))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    report = {}
+    for item in args.run:
+        label, _, spec = item.partition("=")
+        run, _, column = spec.partition(":")
+        with (Path(run) / "metrics.csv").open() as handle:
+            rows = list(csv.DictReader(handle))
+        column = column or args.metric
+        steps = np.cumsum([int(r["steps"]) for r in rows])
+        keep = [i for i, r in enumerate(rows) if r.get(column) not in (None, "")]
+        values = [float(rows[i][column]) for i in keep]
+        ax.plot(steps[keep], values, "o-", ms=3, label=label)
+        report[label] = {"steps": steps[keep].tolist(), column: values}
+    for item in args.reference:
+        name, _, value = item.partition("=")
+        ax.axhline(float(value), ls="--", lw=1.0, color="grey")
+        ax.annotate(name, (0.01, float(value)), xycoords=("axes fraction", "data"), fontsize=8,
+                    va="bottom", color="dimgrey")
+    ax.set(xlabel="optimiser step", ylabel="mean AR@1", title=args.title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(args.png, dpi=110)
+    return report
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -342,10 +383,18 @@ def main() -> None:
     n.add_argument("--loss-steps", type=int, default=4)
     n.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     n.add_argument("--out", type=Path)
+    c = sub.add_parser("curves", help="a metric of several runs against the steps, as a PNG")
+    c.add_argument("--run", action="append", required=True, metavar="LABEL=RUN[:COLUMN]")
+    c.add_argument("--metric", default="train_ar1")
+    c.add_argument("--reference", action="append", default=[], metavar="NAME=VALUE")
+    c.add_argument("--title", default="training-place AR@1")
+    c.add_argument("--png", type=Path, required=True)
+    c.add_argument("--out", type=Path)
     args = parser.parse_args()
     if args.command == "batches" and not args.batch:
         args.batch = [32]
-    report = cmd_batches(args) if args.command == "batches" else cmd_network(args)
+    commands = {"batches": cmd_batches, "network": cmd_network, "curves": cmd_curves}
+    report = commands[args.command](args)
     if args.out is not None:
         args.out.write_text(json.dumps(report, indent=1))
 

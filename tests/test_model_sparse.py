@@ -272,3 +272,33 @@ def test_transposed_conv_onto_a_tensor_not_made_by_its_down_conv():
     assert out.feats[:, 0].tolist() == [8.0, 4.0]
     with pytest.raises(ValueError, match="no parent"):
         tconv(SparseTensor(coarse.coords[1:2], coarse.feats[1:2], 2, 1), fine)
+
+
+def test_scan_norm_normalises_each_scan_by_its_own_voxels_in_training_and_evaluation():
+    from helios_lpr.model import build_model
+    from helios_lpr.model.sparse import SparseScanNorm, SparseTensor
+
+    rng = np.random.default_rng(0)
+    coords = torch.from_numpy(np.concatenate([np.zeros((5, 1)), rng.integers(0, 9, (5, 3))], 1))
+    coords = torch.cat([coords, torch.from_numpy(
+        np.concatenate([np.ones((7, 1)), rng.integers(0, 9, (7, 3))], 1))]).long()
+    feats = torch.from_numpy(rng.normal(3.0, 2.0, (12, 4)).astype(np.float32))
+    out = SparseScanNorm(4)(SparseTensor(coords, feats, 1, 2)).feats
+    for scan in (slice(0, 5), slice(5, 12)):
+        assert torch.allclose(out[scan].mean(0), torch.zeros(4), atol=1e-5)
+        assert torch.allclose(out[scan].var(0, unbiased=False), torch.ones(4), atol=1e-3)
+    torch.manual_seed(0)
+    model = build_model("helios-s", norm="scan")
+    model.train()
+    for m in model.modules():  # dropout off: only the normalisation could couple the scans
+        if isinstance(m, torch.nn.Dropout):
+            m.eval()
+    a = torch.from_numpy(rng.normal(0, 0.2, (2000, 3)).astype(np.float32))
+    b = torch.from_numpy(rng.normal(0, 0.3, (1500, 3)).astype(np.float32))
+    with torch.no_grad():
+        alone, together = model([a]), model([a, b])[:1]
+        model.eval()
+        evaluated = model([a])
+    assert torch.allclose(alone, together, atol=1e-5)
+    assert torch.allclose(alone, evaluated, atol=1e-5)
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in model.modules())

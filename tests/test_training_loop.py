@@ -259,3 +259,27 @@ def test_assignment_lr_scale_gives_only_salads_score_head_and_dustbin_their_own_
     assert [g["lr"] for g in build_optimizer(model, alone)[0].param_groups] == pytest.approx(
         [1e-3, 5e-4]
     )
+
+
+def test_bn_recalibration_gives_checkpoints_the_statistics_of_their_weights_not_another_training(
+        tmp_path):
+    from helios_lpr.training.bn_stats import estimate_bn_statistics
+
+    plain = make_trainer(tmp_path / "plain", ["train.epochs=2"], validate=False)
+    plain.fit()
+    recal = make_trainer(tmp_path / "recal", ["train.epochs=2", "train.bn_recalibrate_scans=24",
+                                              "train.log_ema_metrics=true"])
+    rows = recal.fit()
+    # Training is the same step for step: only BN buffers change, and batch statistics train.
+    assert read_csv(tmp_path / "plain" / "steps.csv") == read_csv(tmp_path / "recal" / "steps.csv")
+    for key, value in plain.model.state_dict().items():
+        if "running" not in key and "num_batches" not in key:
+            assert torch.equal(recal.model.state_dict()[key], value), key
+    # The saved statistics are those of the final weights over the fixed scans.
+    bn = "point_mlp.1.running_mean"
+    assert not torch.allclose(plain.model.state_dict()[bn], recal.model.state_dict()[bn])
+    again = make_trainer(tmp_path / "again", ["train.epochs=2"], validate=False)
+    again.model.load_state_dict(recal.model.state_dict())
+    estimate_bn_statistics(again.model, recal._bn_scans, 3)  # batches of the chunk size
+    assert torch.allclose(again.model.state_dict()[bn], recal.model.state_dict()[bn])
+    assert "val_ar1_ema" in rows[-1] and "val_ar1" in rows[-1]

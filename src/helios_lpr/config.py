@@ -137,6 +137,12 @@ class TrainConfig(Section):
     train_place: str | None = None
     # evaluate every n-th scan of each of that place's folders (1 = all; a fixed subsample)
     train_place_stride: int = Field(1, ge=1)
+    # before every validation and checkpoint, BN running statistics re-estimated with the current
+    # weights over this many fixed training scans (0: off, the running averages as trained). The
+    # averages lag the weights at batch 32 (docs/RESULTS.md 9); training itself is unchanged
+    bn_recalibrate_scans: int = Field(0, ge=0)
+    # with bn_recalibrate_scans: also validate with the running averages first (val_ar1_ema, ...)
+    log_ema_metrics: bool = False
     seed: int = Field(0, ge=0)
     workers: int = Field(0, ge=0)  # DataLoader worker processes; 0 = load in the main process
     device: str = "auto"  # auto | cpu | cuda | cuda:N (helios_lpr.devices.resolve_device)

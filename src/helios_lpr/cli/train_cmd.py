@@ -61,7 +61,8 @@ def train_cmd(
       helios train --data data --model helios-s --epochs 80 --out runs/helios-s\n
       helios train --data data --out runs/quick --max-minutes 5 --batch 256\n
       helios train --data data --out runs/cpu --batch 32 --set train.train_place=auto
-      (on a CPU; also reports AR@1 on the first training place, train_ar1)\n
+      --set train.bn_recalibrate_scans=256   (on a CPU: AR@1 on the first training place as
+      train_ar1; BN statistics of the current weights in every checkpoint, docs/RESULTS.md 9)\n
       helios train --data data --out runs/steps --set train.max_steps=500   (load-independent)\n
       helios train --data data --out runs/ablation --set loss.kind=triplet_both\n
       helios train --resume runs/helios-s --epochs 100\n

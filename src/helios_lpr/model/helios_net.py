@@ -85,6 +85,7 @@ def build_helios(
     attention_residual: bool = False,
     aggregation_kwargs: dict[str, Any] | None = None,
     authors_compat: bool = False,
+    norm: str = "batch",
 ) -> HeliosNet:
     """HeLiOS with SALAD (m = num_clusters, l = cluster_dim, e = token_dim) -> m l + e dims.
 
@@ -93,7 +94,12 @@ def build_helios(
     theta not wrapped, zero points kept, SALAD's zero padding of scans with fewer than m voxels
     (NETWORK.md 10, bugs 3, 4, 7, 2 at batch 1). Per scan, as their batch-1 evaluation; the
     descriptors stay independent of the batch.
+
+    norm: "batch" (the paper's BatchNorm over the batch's voxels) or "scan" (each scan's own
+    voxels, no running statistics: model.sparse.SparseScanNorm; not the paper's network).
     """
+    if norm not in ("batch", "scan"):
+        raise ValueError(f"norm must be 'batch' or 'scan', got {norm!r}")
     if authors_compat:
         attention_kwargs = {**(attention_kwargs or {}), "authors_compat": True}
         aggregation_kwargs = {**(aggregation_kwargs or {}), "authors_compat": True}
@@ -108,6 +114,10 @@ def build_helios(
         attention_kwargs=attention_kwargs,
         attention_residual=attention_residual,
     )
+    if norm == "scan":
+        from helios_lpr.model.sparse import use_scan_norm
+
+        use_scan_norm(backbone)
     aggregator = build_salad(
         feature_size, num_clusters, cluster_dim, token_dim, **(aggregation_kwargs or {})
     )

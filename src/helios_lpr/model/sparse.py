@@ -637,6 +637,38 @@ class SparseBatchNorm(nn.BatchNorm1d):
         return x.replace_feats(super().forward(x.feats))
 
 
+class SparseScanNorm(nn.Module):
+    """Normalisation over each scan's own voxels (an instance norm): per scan and channel, mean 0
+    and variance 1, then BN's affine weight and bias. No running statistics, so training and
+    evaluation compute one function, independent of the other scans of the batch; a scan's
+    density statistics (which differ by sensor) are normalised away. Not the paper's network
+    (``norm="scan"``; docs/RESULTS.md 9)."""
+
+    def __init__(self, channels: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        feats, batch = x.feats, x.batch_index
+        mean = segment_mean(feats, batch, x.batch_size)  # (B, C)
+        centred = feats - mean[batch]
+        var = segment_mean(centred * centred, batch, x.batch_size)  # (B, C), biased as BN's
+        normed = centred * torch.rsqrt(var[batch] + self.eps)
+        return x.replace_feats(normed * self.weight + self.bias)
+
+
+def use_scan_norm(module: nn.Module) -> nn.Module:
+    """Replace every SparseBatchNorm inside ``module`` by a SparseScanNorm (fresh affine)."""
+    for name, child in module.named_children():
+        if isinstance(child, SparseBatchNorm):
+            setattr(module, name, SparseScanNorm(child.num_features, child.eps))
+        else:
+            use_scan_norm(child)
+    return module
+
+
 class SparseReLU(nn.Module):
     def forward(self, x: SparseTensor) -> SparseTensor:
         return x.replace_feats(torch.relu(x.feats))

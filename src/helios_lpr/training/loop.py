@@ -158,6 +158,7 @@ class Trainer:
             data.scans, self.augment if self.cfg.augment else None, self.cfg.workers
         )
         self.state = LoopState(epoch_sums={}, epoch_rows=[], step_rows=[])
+        self._bn_scans: list[np.ndarray] | None = None  # train.bn_recalibrate_scans, loaded once
         self.data_root: str | None = None  # recorded in checkpoints so --resume can find the data
         from helios_lpr.model.precision import amp_enabled, bf16_autocast
 
@@ -253,7 +254,7 @@ class Trainer:
             **{k: v / steps for k, v in (self.state.epoch_sums or {}).items()},
             "seconds": round(seconds, 2),
         }
-        if (
+        validating = (
             self.validate is not None
             and self.dist.is_main
             and (
@@ -261,9 +262,11 @@ class Trainer:
                 or (self.sampler.epoch + 1) % self.cfg.val_every == 0
                 or self.sampler.epoch + 1 == self.cfg.epochs
             )
-        ):
-            metrics = self.validate(unwrap(self.model))
-            row.update(metrics)
+        )
+        if validating:
+            row.update(self._validated())
+        elif self.cfg.bn_recalibrate_scans > 0 and self.dist.is_main:
+            self.recalibrate_bn()  # the checkpoints below carry statistics of their weights
         distributed.barrier()
         if complete:
             self.scheduler.step()
@@ -277,12 +280,39 @@ class Trainer:
         self._write_logs()
         return row
 
+    def _validated(self) -> dict[str, float]:
+        """The validators' metrics; with train.bn_recalibrate_scans, after re-estimating the BN
+        running statistics with the current weights (and, with log_ema_metrics, the metrics of
+        the running averages first, as ``<key>_ema``)."""
+        model = unwrap(self.model)
+        metrics: dict[str, float] = {}
+        if self.cfg.bn_recalibrate_scans > 0:
+            if self.cfg.log_ema_metrics:
+                metrics.update({f"{k}_ema": v for k, v in self.validate(model).items()})
+            self.recalibrate_bn()
+        metrics.update(self.validate(model))
+        return metrics
+
+    def recalibrate_bn(self) -> None:
+        """BN running statistics = the average batch statistics of the current weights over
+        train.bn_recalibrate_scans fixed training scans, in batches of train.batch_size (chunks of
+        chunk_size). Only buffers change: the next training step is the same as without it."""
+        from helios_lpr.training.bn_stats import estimate_bn_statistics
+
+        if self._bn_scans is None:
+            n = len(self.data.pairs.has_positive)
+            rng = np.random.default_rng([self.cfg.seed, 7])
+            picked = rng.choice(n, size=min(self.cfg.bn_recalibrate_scans, n), replace=False)
+            self._bn_scans = self.data.scans.load_many([int(i) for i in picked])
+        estimate_bn_statistics(unwrap(self.model), self._bn_scans,
+                               min(self.cfg.batch_size, self.cfg.chunk_size), self.device)
+
     def _validate_untrained(self) -> None:
         """Row "epoch 0": where the curve starts (it never becomes the best checkpoint)."""
         row: dict[str, Any] = {"epoch": 0, "steps": 0, "complete": True,
                                "lr": self.optimizer.param_groups[0]["lr"]}
         if self.validate is not None and self.dist.is_main:
-            row.update(self.validate(unwrap(self.model)))
+            row.update(self._validated())
         distributed.barrier()
         self.state.epoch_rows = [row]
         self._write_logs()
