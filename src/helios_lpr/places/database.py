@@ -4,28 +4,30 @@ scan (metres) -> `helios_lpr.inference.describe` (or a handcrafted method) -> SQ
 -> nearest places (excluding the robot's own recent scans) -> optional GICP verification and
 re-ranking with the relative pose.
 
-Files: ``PATH`` (SQLite, WAL) holds everything; ``PATH.faiss`` is the faiss index written at
-`close`, trusted on open only when its SHA-256 and row count match those recorded in SQLite (a
-torn or stale index file is rebuilt from the stored descriptors). One process writes a database
-at a time.
+Files: ``PATH`` (SQLite, WAL) holds everything (`storage`); ``PATH.faiss`` is the faiss index
+that a writing handle saves at `close`, trusted on open only when its SHA-256, row count and last
+id match those recorded in SQLite (a torn or stale file is rebuilt from the stored descriptors).
+Several processes may write one database at once: each write is one SQLite write transaction that
+first catches up with the places others added, and a place (sequence, stamp_s) is stored once.
+A handle reads metadata, rows and index in one snapshot and catches up before each query.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+import hashlib
+import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from helios_lpr.io.fingerprint import file_sha256
 from helios_lpr.places import storage
+from helios_lpr.places.index import PlaceIndex
 from helios_lpr.places.methods import PlaceMethod, load_method
 from helios_lpr.places.verify import VerifyConfig
-
-_TIE_MARGIN = 8  # extra neighbours asked from faiss so that ties resolve by id (as `evaluate`)
-_FILTER_AFTER = 2048  # up to this many excluded places are filtered from a longer result list
 
 
 @dataclass(frozen=True)
@@ -39,24 +41,26 @@ class Match:
     score: float | None = None  # fitness after registration in [0, 1]
     relative_pose: np.ndarray | None = None
     pose: np.ndarray | None = None  # the place's stored 4x4 pose (sensor -> world), if given
+    robot: str = ""  # who added it (the service: the token's robot)
+    sensor: str = ""  # the sensor model that scanned it
+
+
+def is_url(path: str | Path) -> bool:
+    return str(path).startswith(("http://", "https://"))
 
 
 class PlaceDatabase:
     """Places of one method in SQLite + an in-memory index; use `PlaceDatabase.open`."""
 
-    def __init__(self, path: Path, conn: Any, method: PlaceMethod, verify: VerifyConfig) -> None:
+    def __init__(
+        self, path: Path, conn: Any, method: PlaceMethod, verify: VerifyConfig, readonly: bool
+    ) -> None:
         self.path, self._conn, self.method, self.verify_config = path, conn, method, verify
-        meta = storage.read_meta(conn)
-        self.dim = int(meta["dim"]) if "dim" in meta else None
-        rows = storage.read_places(conn, self.dim or 0, descriptors=False)
-        self._ids, self._sequences, self._stamps = rows.ids, rows.sequences, rows.stamps_s
-        self._rows_of: dict[str, list[int]] = {}  # sequence -> its index rows, in add order
-        for row, name in enumerate(self._sequences):
-            self._rows_of.setdefault(name, []).append(row)
-        self._index: Any = None  # faiss index, or (N, D) descriptors for a method's own search
+        self.readonly = readonly
+        self._with_robot = "robot" in storage.columns(conn)  # False: schema 1 opened read-only
+        self._index: PlaceIndex | None = None  # None until the first place fixes the dimension
         self._index_fresh = False  # True when PATH.faiss already holds exactly this index
-        if self.dim is not None:
-            self._load_index(meta)
+        self._load()
 
     # ---------------------------------------------------------------------------------- opening
     @classmethod
@@ -66,45 +70,54 @@ class PlaceDatabase:
         method: str | None = "helios-s",
         weights: str | Path | None = None,
         verify_config: VerifyConfig | None = None,
-    ) -> PlaceDatabase:
-        """Create or reopen the database at ``path`` (a SQLite file).
+        readonly: bool = False,
+        token: str | None = None,
+    ) -> Any:
+        """Create or reopen the database at ``path`` (a SQLite file), or connect to a service.
 
-        ``method``: a model name (``helios-s``, ...) or ``solid`` / ``scancontext``; ``None``
-        reopens with the recorded method and weights. A reopen with another method or other
-        weights than the ones recorded raises ValueError.
+        ``method``: a model name (``helios-s``, ...) or ``solid`` / ``scancontext``, recorded when
+        the file is created; ``None`` reopens with the recorded method and weights (and never
+        creates). A reopen with another method or other weights than the recorded ones raises
+        ValueError. ``readonly``: never write (queries only). ``path`` ``http://HOST:PORT``: a
+        `PlaceClient` of a running ``helios serve`` with the same methods (``token`` required).
         """
+        if is_url(path):
+            from helios_lpr.places.client import PlaceClient
+
+            return PlaceClient(str(path), token=token)
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        conn = storage.connect(path)
+        created = None
+        if method is not None and not readonly and not path.exists():
+            created = load_method(method, weights)  # a refused method leaves no file behind
+            if not storage.create(path, _method_meta(created, weights)):
+                created = None  # another process created it first: check what it recorded
+        conn = storage.connect(path, readonly)
         try:
             meta = storage.read_meta(conn)
-            place_method = _checked_method(path, meta, method, weights)
-            if "method" not in meta:
-                storage.write_meta(
-                    conn,
-                    {
-                        "schema": storage.SCHEMA_VERSION,
-                        "method": place_method.name,
-                        "identity": place_method.identity,
-                        "weights": "" if weights is None else str(weights),
-                    },
-                )
-            return cls(path, conn, place_method, verify_config or VerifyConfig())
+            place_method = _checked_method(path, meta, method, weights, created)
+            return cls(path, conn, place_method, verify_config or VerifyConfig(), readonly)
         except BaseException:
             conn.close()
             raise
 
     def __len__(self) -> int:
-        return len(self._ids)
+        return 0 if self._index is None else len(self._index)
+
+    @property
+    def dim(self) -> int | None:
+        return None if self._index is None else self._index.dim
 
     def known_stamps(self) -> set[tuple[str, float]]:
         """(sequence, stamp_s) of every place: lets a stopped bulk add skip what it already did."""
-        return set(zip(self._sequences, self._stamps.tolist(), strict=True))
+        self.refresh()
+        if self._index is None:
+            return set()
+        return set(zip(self._index.sequences, self._index.stamps_s.tolist(), strict=True))
 
     @property
     def ids(self) -> np.ndarray:
         """(N,) int64 ids of the places, in the order they were added."""
-        return self._ids.copy()
+        return np.zeros(0, np.int64) if self._index is None else self._index.ids.copy()
 
     def __enter__(self) -> PlaceDatabase:
         return self
@@ -124,17 +137,23 @@ class PlaceDatabase:
         sequence: str,
         pose: np.ndarray | None = None,
         keep_cloud: bool = True,
+        robot: str = "",
+        sensor: str = "",
     ) -> int:
         """Describe one scan ((N, 3|4) metres, sensor frame) and store it; returns its id.
 
         ``keep_cloud`` stores the downsampled cloud that `query(verify=True)` registers against.
+        A place already stored (same sequence and stamp) is not stored again: its id comes back.
         """
         from helios_lpr.places.verify import prepare_cloud
 
+        self._check_writable()
         descriptor = self.method.describe([np.asarray(scan_m)])  # (1, D)
         cloud = prepare_cloud(scan_m, self.verify_config) if keep_cloud else None
         poses = None if pose is None else [pose]
-        return self.add_descriptors(descriptor, [stamp_s], [sequence], poses, [cloud])[0]
+        return self.add_descriptors(
+            descriptor, [stamp_s], [sequence], poses, [cloud], robot=robot, sensor=sensor
+        )[0]
 
     def add_descriptors(
         self,
@@ -143,14 +162,18 @@ class PlaceDatabase:
         sequences: Sequence[str],
         poses: Sequence[np.ndarray | None] | None = None,
         clouds_m: Sequence[np.ndarray | None] | None = None,
+        robot: str = "",
+        sensor: str = "",
     ) -> list[int]:
         """Store (B, D) precomputed descriptors (of this database's method) in one transaction.
 
         ``clouds_m``: (M, 3) clouds in metres for verification, as `verify.prepare_cloud` makes
-        them (None = no verification for that place).
+        them (None = no verification for that place). Returns each place's id (an existing one
+        for a place already stored).
         """
         from helios_lpr.evaluation.retrieval import check_descriptors
 
+        self._check_writable()
         desc = check_descriptors(descriptors, f"{self.path}: descriptors")
         n = len(desc)
         poses = list(poses) if poses is not None else [None] * n
@@ -160,7 +183,9 @@ class PlaceDatabase:
                 f"{self.path}: {n} descriptors but {len(stamps_s)} stamps, {len(sequences)} "
                 f"sequences, {len(poses)} poses, {len(clouds)} clouds"
             )
-        self._check_dim(desc.shape[1])
+        stamps = np.asarray(stamps_s, dtype=np.float64)
+        if not np.isfinite(stamps).all():
+            raise ValueError(f"{self.path}: stamps must be finite seconds, got {stamps_s}")
         rows = [
             (
                 str(seq),
@@ -168,19 +193,21 @@ class PlaceDatabase:
                 d.astype("<f4").tobytes(),
                 storage.encode_pose(pose),
                 None if cloud is None else storage.encode_cloud(cloud),
+                str(robot),
+                str(sensor),
             )
             for seq, stamp, d, pose, cloud in zip(
-                sequences, stamps_s, desc, poses, clouds, strict=True
+                sequences, stamps, desc, poses, clouds, strict=True
             )
         ]
-        ids = storage.insert_places(self._conn, rows)  # committed: survives a kill from here on
-        self._append(np.asarray(ids, np.int64), list(map(str, sequences)), stamps_s, desc)
-        return ids
+        return self._store([(rows, desc)], "add places to")
 
     def merge(self, other: PlaceDatabase, batch: int = 1024) -> list[int]:
-        """Copy every place of ``other`` (same method and weights) in; returns their new ids.
+        """Copy every place of ``other`` (same method and weights) in; returns their ids here.
 
-        The result equals a database built from this one's places, then the other's, in order.
+        One transaction (a killed merge leaves nothing; a retry does it all), and places already
+        here (same sequence and stamp) are kept once. Without such repeats the result equals a
+        database built from this one's places, then the other's, in order.
         """
         if other is self or other.path.resolve() == self.path.resolve():
             raise ValueError(f"{self.path}: cannot merge a database into itself")
@@ -189,21 +216,109 @@ class PlaceDatabase:
                 f"cannot merge {other.path} ({other.method.identity}) into {self.path} "
                 f"({self.method.identity}): built with other methods or weights"
             )
-        ids: list[int] = []
-        chunk: list[tuple] = []
-        for row in storage.iter_places(other._conn, batch):
-            chunk.append(row)
-            if len(chunk) == batch:
-                ids += self._insert_rows(chunk)
-                chunk = []
-        return ids + (self._insert_rows(chunk) if chunk else [])
 
-    def _insert_rows(self, rows: list[tuple]) -> list[int]:
-        desc = np.stack([np.frombuffer(r[2], "<f4") for r in rows]).astype(np.float32)
-        self._check_dim(desc.shape[1])
-        ids = storage.insert_places(self._conn, rows)
-        self._append(np.asarray(ids, np.int64), [r[0] for r in rows], [r[1] for r in rows], desc)
+        def batches() -> Iterable[tuple[list, np.ndarray]]:
+            with storage.snapshot(other._conn):
+                for ids, rows in storage.iter_places(other._conn, batch):
+                    blobs = [r[2] for r in rows]
+                    where = str(other.path)
+                    desc = storage.decode_descriptors(
+                        blobs, len(blobs[0]) // 4, np.array(ids), where
+                    )
+                    yield rows, desc
+
+        return self._store(batches(), f"merge {other.path} into")
+
+    def _store(self, batches: Iterable[tuple[list, np.ndarray]], action: str) -> list[int]:
+        """Insert batches of (rows, (B, D) descriptors) in one write transaction -> ids per row."""
+        self._check_writable()
+        ids: list[int] = []
+        try:
+            with storage.errors(self.path, action), storage.transaction(self._conn):
+                self.refresh()  # others' places first: they precede ours in id order
+                for rows, desc in batches:
+                    index = self._index_of_dim(desc.shape[1])
+                    got, new = storage.insert_places(self._conn, rows)
+                    keep = np.flatnonzero(new)
+                    index.append(
+                        np.asarray(got, np.int64)[keep],
+                        [rows[i][0] for i in keep],
+                        [rows[i][1] for i in keep],
+                        desc[keep],
+                    )
+                    ids += got
+        except BaseException:
+            self._index, self._index_fresh = None, False  # drop the rolled-back places
+            with contextlib.suppress(Exception):
+                self.refresh()
+            raise
+        self._index_fresh = False
         return ids
+
+    def _check_writable(self) -> None:
+        if self.readonly:
+            raise ValueError(f"{self.path}: opened read-only; cannot add places")
+
+    def _index_of_dim(self, dim: int) -> PlaceIndex:
+        """The index (made, and the dimension recorded, by the first place) for ``dim`` values."""
+        if self._index is None:
+            storage.put_meta(self._conn, {"dim": str(dim)})  # inside the caller's transaction
+            self._index = PlaceIndex(dim, self.method.search)
+        elif dim != self._index.dim:
+            raise ValueError(
+                f"{self.path}: descriptors of {dim} values, the database has {self._index.dim}"
+            )
+        return self._index
+
+    # ---------------------------------------------------------------------------------- reading
+    def _load(self) -> None:
+        """Metadata, rows and index in one snapshot of the file."""
+        self._index, self._index_fresh = None, False
+        with storage.errors(self.path, "read"), storage.snapshot(self._conn):
+            meta = storage.read_meta(self._conn)
+            if "dim" not in meta:
+                return
+            dim = int(meta["dim"])
+            rows = storage.read_places(self._conn, dim, descriptors=False)
+            vectors, covered = self._trusted_index_file(meta, rows.ids, dim)
+            index = PlaceIndex(dim, self.method.search, vectors)
+            index.add_places(rows.ids, rows.sequences, rows.stamps_s)
+            after = int(rows.ids[covered - 1]) if covered else 0
+            index.add_vectors(storage.read_places(self._conn, dim, after).descriptors)
+        self._index, self._index_fresh = index, covered == len(rows.ids)
+
+    def _trusted_index_file(self, meta: dict[str, str], ids: np.ndarray, dim: int):
+        """(faiss index, rows it covers) from PATH.faiss when it is this database's, else (None, 0).
+
+        The file may cover the first places only (others added since it was written).
+        """
+        count = int(meta.get("index_count", "0"))
+        if self.method.search is not None or not 0 < count <= len(ids):
+            return None, 0
+        if meta.get("index_last_id") != str(int(ids[count - 1])):
+            return None, 0
+        try:
+            data = self.index_path.read_bytes()  # hashed and parsed from the same bytes
+        except OSError:
+            return None, 0
+        if hashlib.sha256(data).hexdigest() != meta.get("index_sha256"):
+            return None, 0
+        vectors = PlaceIndex.deserialize(data)
+        return (vectors, count) if (vectors.ntotal, vectors.d) == (count, dim) else (None, 0)
+
+    def refresh(self) -> int:
+        """Catch up with the places other processes stored since; returns how many arrived."""
+        with storage.errors(self.path, "read"), storage.snapshot(self._conn):
+            if self._index is None:
+                dim = storage.read_meta(self._conn).get("dim")
+                if dim is None:
+                    return 0
+                self._index = PlaceIndex(int(dim), self.method.search)
+            rows = storage.read_places(self._conn, self._index.dim, self._index.last_id)
+        if len(rows.ids):
+            self._index.append(rows.ids, rows.sequences, rows.stamps_s, rows.descriptors)
+            self._index_fresh = False
+        return len(rows.ids)
 
     # --------------------------------------------------------------------------------- querying
     def query(
@@ -222,6 +337,7 @@ class PlaceDatabase:
         not close a loop with where it just was. ``verify``: register the scan to each candidate
         (places stored without a cloud get score 0) and return them by fitness, best first.
         """
+        _check_query(k, exclude_recent_s)
         descriptor = self.method.describe([np.asarray(scan_m)])[0]
         matches = self.query_descriptor(descriptor, k, exclude_recent_s, sequence, stamp_s)
         if verify and matches:
@@ -239,8 +355,8 @@ class PlaceDatabase:
         stamp_s: float | None = None,
     ) -> list[Match]:
         """`query` for a precomputed (D,) descriptor (no verification)."""
-        if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
+        _check_query(k, exclude_recent_s)
+        self.refresh()
         if len(self) == 0:
             return []
         query = np.asarray(descriptor, dtype=np.float32).reshape(1, -1)
@@ -248,62 +364,26 @@ class PlaceDatabase:
             raise ValueError(
                 f"{self.path}: query descriptor has {query.shape[1]} values, database {self.dim}"
             )
-        excluded = self._excluded_rows(exclude_recent_s, sequence, stamp_s)
-        rows, distances = self._search(query, k, excluded)
+        if not np.isfinite(query).all():
+            raise ValueError(f"{self.path}: the query descriptor contains NaN or inf")
+        excluded = self._index.excluded_rows(exclude_recent_s, sequence, stamp_s)
+        rows, distances = self._index.search(query, k, excluded)
         pairs = zip(rows, distances, strict=True)
         return [self._match(int(r), float(d)) for r, d in pairs if r >= 0]
 
-    def _excluded_rows(
-        self, exclude_recent_s: float, sequence: str | None, stamp_s: float | None
-    ) -> np.ndarray:
-        """(E,) int64 index rows that a query of ``sequence`` at ``stamp_s`` may not retrieve."""
-        own = np.asarray(self._rows_of.get(sequence, []) if sequence is not None else [], np.int64)
-        if len(own) == 0:
-            return own
-        stamps = self._stamps[own]
-        reference_s = float(stamps.max()) if stamp_s is None else float(stamp_s)
-        # as the protocol's intra pairs: only places older than t - exclude_recent_s remain
-        return own[stamps >= reference_s - exclude_recent_s]
-
-    def _search(self, query: np.ndarray, k: int, excluded: np.ndarray):
-        """(1, D) query -> (rows (k',), distances (k',)) over the non-excluded rows."""
-        allowed = len(self) - len(excluded)
-        if allowed <= 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.float32)
-        k = min(k, allowed)
-        if self.method.search is not None:  # the method's own retrieval (Scan Context)
-            keep = np.ones(len(self), bool)
-            keep[excluded] = False
-            rows = np.flatnonzero(keep)
-            idx, dist = self.method.search(self._index[rows], query, k)
-            return rows[idx[0]], dist[0]
-        return self._faiss_search(query, k, excluded)
-
-    def _faiss_search(self, query: np.ndarray, k: int, excluded: np.ndarray):
-        import faiss
-
-        from helios_lpr.evaluation.retrieval import finish_candidates
-
-        k_ask = min(len(self) - len(excluded), k + _TIE_MARGIN)
-        params, inner = None, None
-        if len(excluded) > _FILTER_AFTER:  # many: faiss skips them (slower per row)
-            inner = faiss.IDSelectorBatch(np.ascontiguousarray(excluded, dtype=np.int64))
-            params = faiss.SearchParameters(sel=faiss.IDSelectorNot(inner))
-        elif len(excluded):  # a few: ask for that many more and drop them
-            k_ask = min(len(self), k_ask + len(excluded))
-        distances, rows = self._index.search(query, k_ask, params=params)  # (1, k_ask)
-        found = (rows[0] >= 0) & ~np.isin(rows[0], excluded)
-        cand = rows[0][found]
-        vectors = self._index.reconstruct_batch(cand)  # (C, D): the exact tie rule of evaluate
-        local, dist = finish_candidates(
-            vectors, query, np.arange(len(cand))[None], distances[:, found], "l2", k
-        )
-        return cand[local[0]], dist[0]
-
     def _match(self, row: int, distance: float) -> Match:
-        place_id = int(self._ids[row])
-        pose = storage.decode_pose(storage.read_column(self._conn, place_id, "pose"))
-        return Match(place_id, self._sequences[row], float(self._stamps[row]), distance, pose=pose)
+        index = self._index
+        place_id = int(index.ids[row])
+        pose, robot, sensor = storage.read_details(self._conn, place_id, self._with_robot)
+        return Match(
+            place_id,
+            index.sequences[row],
+            float(index.stamps_s[row]),
+            distance,
+            pose=storage.decode_pose(pose),
+            robot=robot,
+            sensor=sensor,
+        )
 
     def _verified(self, query_cloud: np.ndarray, matches: list[Match]) -> list[Match]:
         from dataclasses import replace
@@ -324,83 +404,38 @@ class PlaceDatabase:
 
     def cloud(self, place_id: int) -> np.ndarray | None:
         """The stored verification cloud ((M, 3) metres) of a place, or None."""
-        blob = storage.read_column(self._conn, place_id, "cloud")
+        blob = storage.read_cloud(self._conn, place_id)
         return None if blob is None else storage.decode_cloud(blob)
 
     # ------------------------------------------------------------------------------ the index
-    def _check_dim(self, dim: int) -> None:
-        if self.dim is None:
-            storage.write_meta(self._conn, {"dim": str(dim)})
-            self.dim = dim
-            self._index = self._new_index(np.zeros((0, dim), np.float32))
-        elif dim != self.dim:
-            raise ValueError(
-                f"{self.path}: descriptors of {dim} values, the database has {self.dim}"
-            )
-
-    def _new_index(self, descriptors: np.ndarray) -> Any:
-        if self.method.search is not None:
-            return np.ascontiguousarray(descriptors, dtype=np.float32)
-        import faiss
-
-        index = faiss.IndexFlatL2(descriptors.shape[1])
-        index.add(np.ascontiguousarray(descriptors, dtype=np.float32))
-        return index
-
-    def _append(self, ids: np.ndarray, sequences: list[str], stamps_s, desc: np.ndarray) -> None:
-        for row, name in enumerate(sequences, start=len(self._ids)):
-            self._rows_of.setdefault(name, []).append(row)
-        self._ids = np.concatenate([self._ids, ids])
-        self._sequences += sequences
-        self._stamps = np.concatenate([self._stamps, np.asarray(stamps_s, np.float64)])
-        if self.method.search is not None:
-            self._index = np.concatenate([self._index, desc])
-        else:
-            self._index.add(desc)
-        self._index_fresh = False
-
-    def _load_index(self, meta: dict[str, str]) -> None:
-        """The index file when it is exactly this database's (hash + count), else a rebuild."""
-        if self.method.search is None and self._index_file_valid(meta):
-            import faiss
-
-            self._index = faiss.read_index(str(self.index_path))
-            self._index_fresh = True
-            return
-        rows = storage.read_places(self._conn, self.dim, descriptors=True)
-        self._index = self._new_index(rows.descriptors)
-
-    def _index_file_valid(self, meta: dict[str, str]) -> bool:
-        path = self.index_path
-        if not path.is_file() or meta.get("index_count") != str(len(self)):
-            return False
-        last_id = str(int(self._ids[-1])) if len(self) else ""
-        recorded_sha256 = meta.get("index_sha256")
-        return meta.get("index_last_id") == last_id and recorded_sha256 == file_sha256(path)
-
     def save_index(self) -> None:
-        """Write PATH.faiss atomically and record its hash (done by `close`)."""
-        if self.method.search is not None or self._index is None or self._index_fresh:
-            return
-        import faiss
+        """Write PATH.faiss atomically and record its hash (done by `close` of a writing handle).
 
+        Under the write lock, after catching up: the file covers every place stored then.
+        """
+        if self.readonly or self.method.search is not None or self._index_fresh:
+            return
         from helios_lpr.atomic import atomic_path
 
-        with atomic_path(self.index_path) as tmp:  # a reader never sees half an index file
-            faiss.write_index(self._index, str(tmp))
-        last_id = str(int(self._ids[-1])) if len(self) else ""
-        storage.write_meta(
-            self._conn,
-            {
-                "index_count": str(len(self)),
-                "index_last_id": last_id,
-                "index_sha256": file_sha256(self.index_path),
-            },
-        )
+        with storage.errors(self.path, "write the index of"), storage.transaction(self._conn):
+            self.refresh()
+            if self._index is None:
+                return
+            data = self._index.serialize()
+            with atomic_path(self.index_path) as tmp:  # a reader never sees half an index file
+                tmp.write_bytes(data)
+            storage.put_meta(
+                self._conn,
+                {
+                    "index_count": str(len(self._index)),
+                    "index_last_id": str(self._index.last_id),
+                    "index_sha256": hashlib.sha256(data).hexdigest(),
+                },
+            )
         self._index_fresh = True
 
     def close(self) -> None:
-        """Write the index file and close SQLite (idempotent)."""
+        """Write the index file (writing handles) and close SQLite (idempotent)."""
         if self._conn is None:
             return
         try:
@@ -410,22 +445,48 @@ class PlaceDatabase:
             self._conn = None
 
 
+def _check_query(k: int, exclude_recent_s: float) -> None:
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    if math.isnan(exclude_recent_s) or exclude_recent_s < 0:
+        raise ValueError(
+            f"exclude_recent_s must be >= 0 seconds (inf: none), got {exclude_recent_s}"
+        )
+
+
+def _method_meta(method: PlaceMethod, weights: str | Path | None) -> dict[str, str]:
+    return {
+        "method": method.name,
+        "identity": method.identity,
+        "weights": "" if weights is None else str(weights),
+    }
+
+
 def _checked_method(
-    path: Path, meta: dict[str, str], method: str | None, weights: str | Path | None
+    path: Path,
+    meta: dict[str, str],
+    method: str | None,
+    weights: str | Path | None,
+    loaded: PlaceMethod | None = None,
 ) -> PlaceMethod:
-    """The method to open ``path`` with; refuses one that differs from the recorded one."""
+    """The method to open ``path`` with; refuses one that differs from the recorded one.
+
+    ``loaded``: the method this process just created the file with (not loaded twice).
+    """
     recorded = meta.get("method")
+    if recorded is None:
+        raise ValueError(f"{path}: not a place database (no method recorded)")
     if method is None:
-        method = recorded or "helios-s"
-        if recorded and weights is None and meta.get("weights"):
+        method = recorded
+        if weights is None and meta.get("weights"):
             weights = meta["weights"]
-    if recorded is not None and method != recorded:
+    if method != recorded:
         raise ValueError(
             f"{path}: the database was built with method {recorded!r}; cannot open it with "
             f"{method!r} (descriptors of different methods are not comparable)"
         )
-    place_method = load_method(method, weights)
-    if recorded is not None and place_method.identity != meta.get("identity"):
+    place_method = loaded or load_method(method, weights)
+    if place_method.identity != meta.get("identity"):
         raise ValueError(
             f"{path}: the database was built with {meta.get('identity')!r}; "
             f"these weights give {place_method.identity!r}"

@@ -1,39 +1,48 @@
 """SQLite storage of a place database: one row per place, metadata in a key/value table.
 
-WAL journal, every write one transaction: a process killed during an insert loses at most that
-insert, and readers never see half of one. Descriptors are float32 blobs; verification clouds are
-int16 centimetres (+-327 m), zlib-compressed; poses are 16 float64 (row-major 4x4).
+WAL journal, every write one ``BEGIN IMMEDIATE`` transaction (SQLite's own write lock: one writer
+at a time, readers never blocked and never seeing half a write). A place is keyed by (sequence,
+stamp_s): adding it again returns the id it already has. A new file is built under a temporary
+name and linked into place, so ``PATH`` is either absent or a complete place database (a 0-byte
+or foreign file is never ours). Descriptors are float32 blobs; verification clouds are int16
+centimetres (+-327 m), zlib-compressed; poses are 16 float64 (row-major 4x4).
 """
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import zlib
-from collections.abc import Iterable
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"  # 2: robot and sensor columns, unique (sequence, stamp_s)
+APPLICATION_ID = 0x484C5044  # "HLPD" in the SQLite header: a helios-lpr place database
+BUSY_TIMEOUT_S = 60.0  # how long a writer waits for another one's transaction
 _CM_PER_M = 100.0
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS places (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    sequence TEXT NOT NULL,
-    stamp_s REAL NOT NULL,
-    descriptor BLOB NOT NULL,
-    pose BLOB,
-    cloud BLOB
-);
-CREATE INDEX IF NOT EXISTS places_by_sequence ON places (sequence, stamp_s);
-"""
+_REQUIRED = ("id", "sequence", "stamp_s", "descriptor", "pose", "cloud")
+_TABLES = (
+    "CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
+    "CREATE TABLE places (id INTEGER PRIMARY KEY AUTOINCREMENT, sequence TEXT NOT NULL, "
+    "stamp_s REAL NOT NULL, descriptor BLOB NOT NULL, pose BLOB, cloud BLOB, "
+    "robot TEXT NOT NULL DEFAULT '', sensor TEXT NOT NULL DEFAULT '')",
+    "CREATE UNIQUE INDEX places_key ON places (sequence, stamp_s)",
+)
+# (sequence, stamp_s, descriptor, pose, cloud, robot, sensor): what insert_places takes
+Row = tuple[str, float, bytes, "bytes | None", "bytes | None", str, str]
+
+
+class StorageError(OSError):
+    """SQLite could not read or write the file (disk full, read-only media, I/O error)."""
 
 
 @dataclass
 class PlaceRows:
-    """Places in id order (the faiss index rows): metadata and optionally descriptors."""
+    """Places in id order (the index rows): metadata and optionally descriptors."""
 
     ids: np.ndarray  # (N,) int64
     sequences: list[str]
@@ -41,29 +50,132 @@ class PlaceRows:
     descriptors: np.ndarray | None  # (N, D) float32
 
 
-def connect(path: Path) -> sqlite3.Connection:
-    """Open (or create) the SQLite file in WAL mode with the schema in place."""
+# ------------------------------------------------------------------------------ opening files
+def create(path: Path, meta: dict[str, str]) -> bool:
+    """Create the database at ``path`` with ``meta``; False when a file is already there."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.creating")
+    tmp.unlink(missing_ok=True)
     try:
-        conn = sqlite3.connect(str(path), isolation_level=None)  # explicit transactions only
-        conn.execute("PRAGMA journal_mode=WAL")
-        conn.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: a killed process loses nothing
-        conn.executescript(_SCHEMA)
-    except sqlite3.DatabaseError as exc:
-        raise ValueError(f"{path}: not a place database (SQLite): {exc}") from exc
+        conn = sqlite3.connect(str(tmp), isolation_level=None)
+        try:
+            conn.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+            conn.execute("PRAGMA journal_mode=WAL")  # persistent: recorded in the header
+            with transaction(conn):
+                for statement in _TABLES:
+                    conn.execute(statement)
+                put_meta(conn, {"schema": SCHEMA_VERSION, **meta})
+        finally:
+            conn.close()
+        os.link(tmp, path)  # atomic, and fails when another process created it first
+        return True
+    except FileExistsError:
+        return False
+    except sqlite3.Error as exc:
+        raise StorageError(f"{path}: cannot create the place database: {exc}") from exc
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def connect(path: Path, readonly: bool) -> sqlite3.Connection:
+    """Open an existing place database; ValueError when the file is not one (nothing written).
+
+    A read-only open of a file in a folder SQLite cannot write (read-only media) opens it as
+    immutable: WAL readers need the folder for their ``-shm`` file.
+    """
+    if not path.is_file():
+        raise ValueError(f"{path}: no such place database")
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: an empty file (0 bytes), not a place database; remove it")
+    writable = folder_writable(path)
+    if not readonly and not writable:
+        raise StorageError(
+            f"{path}: the folder {path.parent} is not writable (read-only media?); SQLite's WAL "
+            "journal needs to write beside the database: copy it to writable storage, or open it "
+            "read-only (places query does)"
+        )
+    uri = f"file:{path.absolute()}?mode=ro" + ("" if writable else "&immutable=1")
+    try:
+        conn = sqlite3.connect(
+            uri if readonly else str(path),
+            uri=readonly,
+            isolation_level=None,  # explicit transactions only
+            timeout=BUSY_TIMEOUT_S,
+            check_same_thread=False,  # the service serialises calls itself
+        )
+    except sqlite3.Error as exc:
+        raise StorageError(f"{path}: cannot open: {exc}") from exc
+    try:
+        check_ours(conn, path)
+        if not readonly:
+            # WAL + NORMAL: a killed process loses nothing committed
+            conn.execute("PRAGMA synchronous=NORMAL")
+            upgrade(conn, path)
+    except BaseException:
+        conn.close()
+        raise
     return conn
 
 
-def read_meta(conn: sqlite3.Connection) -> dict[str, str]:
-    return dict(conn.execute("SELECT key, value FROM meta").fetchall())
+def folder_writable(path: Path) -> bool:
+    return os.access(path.absolute().parent, os.W_OK | os.X_OK)
 
 
-def write_meta(conn: sqlite3.Connection, values: dict[str, str]) -> None:
+def check_ours(conn: sqlite3.Connection, path: Path) -> None:
+    """ValueError unless ``conn`` is a helios-lpr place database with every column it needs."""
+    try:
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    except sqlite3.DatabaseError as exc:
+        raise ValueError(f"{path}: not a place database (SQLite says: {exc})") from exc
+    if not {"meta", "places"} <= tables:
+        raise ValueError(
+            f"{path}: not a place database (a SQLite file with tables {sorted(tables) or 'none'})"
+        )
+    if "schema" not in read_meta(conn):
+        raise ValueError(f"{path}: not a place database (its meta table has no schema)")
+    missing = [c for c in _REQUIRED if c not in columns(conn)]
+    if missing:
+        raise ValueError(f"{path}: table places has no column {', '.join(missing)}: damaged")
+
+
+def columns(conn: sqlite3.Connection) -> set[str]:
+    return {r[1] for r in conn.execute("PRAGMA table_info(places)")}
+
+
+def upgrade(conn: sqlite3.Connection, path: Path) -> None:
+    """Schema 1 -> 2 (robot, sensor, unique places) in one transaction; ValueError on duplicates."""
+    if read_meta(conn)["schema"] == SCHEMA_VERSION:
+        return
     with transaction(conn):
-        conn.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)", list(values.items()))
+        have = columns(conn)
+        for name in ("robot", "sensor"):
+            if name not in have:
+                conn.execute(f"ALTER TABLE places ADD COLUMN {name} TEXT NOT NULL DEFAULT ''")
+        try:
+            conn.execute("CREATE UNIQUE INDEX places_key ON places (sequence, stamp_s)")
+        except sqlite3.IntegrityError as exc:
+            raise ValueError(
+                f"{path}: places stored twice (same sequence and stamp), written before adds were "
+                "idempotent: merge it into a new database to drop the repeats"
+            ) from exc
+        put_meta(conn, {"schema": SCHEMA_VERSION})
 
 
+@contextmanager
+def errors(path: Path, action: str) -> Iterator[None]:
+    """SQLite's operational errors (disk full, read-only, I/O) -> StorageError naming the file."""
+    try:
+        yield
+    except sqlite3.OperationalError as exc:
+        hint = " (nothing of this call was stored)" if "full" in str(exc) else ""
+        raise StorageError(f"{path}: cannot {action}: {exc}{hint}") from exc
+    except sqlite3.DatabaseError as exc:
+        raise StorageError(f"{path}: cannot {action}, damaged database: {exc}") from exc
+
+
+# --------------------------------------------------------------------------------- transactions
 class transaction:  # noqa: N801 - used as `with transaction(conn):`
-    """BEGIN IMMEDIATE ... COMMIT, ROLLBACK on an exception."""
+    """BEGIN IMMEDIATE ... COMMIT (the write lock), ROLLBACK on an exception."""
 
     def __init__(self, conn: sqlite3.Connection) -> None:
         self.conn = conn
@@ -73,9 +185,40 @@ class transaction:  # noqa: N801 - used as `with transaction(conn):`
         return self.conn
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        self.conn.execute("ROLLBACK" if exc_type is not None else "COMMIT")
+        if exc_type is None:
+            self.conn.execute("COMMIT")
+        elif self.conn.in_transaction:
+            self.conn.execute("ROLLBACK")
 
 
+@contextmanager
+def snapshot(conn: sqlite3.Connection) -> Iterator[None]:
+    """Reads in one version of the file (a read transaction), or inside the caller's."""
+    if conn.in_transaction:
+        yield
+        return
+    conn.execute("BEGIN")
+    try:
+        yield
+    finally:
+        conn.execute("COMMIT")
+
+
+def read_meta(conn: sqlite3.Connection) -> dict[str, str]:
+    return dict(conn.execute("SELECT key, value FROM meta").fetchall())
+
+
+def put_meta(conn: sqlite3.Connection, values: dict[str, str]) -> None:
+    """Set meta keys inside the caller's transaction."""
+    conn.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)", list(values.items()))
+
+
+def write_meta(conn: sqlite3.Connection, values: dict[str, str]) -> None:
+    with transaction(conn):
+        put_meta(conn, values)
+
+
+# ----------------------------------------------------------------------------------- encodings
 def encode_cloud(points_m: np.ndarray) -> bytes:
     """(M, 3) metres -> zlib(int16 centimetres); points beyond +-327 m are dropped."""
     cm = np.round(np.asarray(points_m, dtype=np.float64)[:, :3] * _CM_PER_M)
@@ -102,68 +245,92 @@ def decode_pose(blob: bytes | None) -> np.ndarray | None:
     return None if blob is None else np.frombuffer(blob, dtype="<f8").reshape(4, 4).copy()
 
 
-def insert_places(
-    conn: sqlite3.Connection,
-    rows: Iterable[tuple[str, float, bytes, bytes | None, bytes | None]],
-) -> list[int]:
-    """(sequence, stamp_s, descriptor blob, pose blob, cloud blob) rows, one transaction -> ids.
-
-    AUTOINCREMENT under the write lock of one transaction numbers the rows consecutively after
-    the largest id ever used; the count is checked before the commit.
-    """
-    rows = list(rows)
-    with transaction(conn):
-        before = _last_id(conn)
-        conn.executemany(
-            "INSERT INTO places (sequence, stamp_s, descriptor, pose, cloud) "
-            "VALUES (?, ?, ?, ?, ?)",
-            rows,
+def decode_descriptors(blobs: list[bytes], dim: int, ids: np.ndarray, where: str) -> np.ndarray:
+    """(N, D) float32 from stored blobs; ValueError naming the places that are not finite."""
+    sizes = {len(b) for b in blobs}
+    if blobs and sizes != {4 * dim}:
+        raise ValueError(f"{where}: descriptors of {sorted(sizes)} bytes, expected {4 * dim}")
+    desc = np.frombuffer(b"".join(blobs), dtype="<f4").reshape(len(blobs), dim)
+    bad = ~np.isfinite(desc).all(axis=1)
+    if bad.any():
+        raise ValueError(
+            f"{where}: {int(bad.sum())} stored descriptor(s) contain NaN or inf "
+            f"(place ids {ids[bad][:5].tolist()})"
         )
-        after = _last_id(conn)
-        if after - before != len(rows):
-            raise RuntimeError(f"inserted {len(rows)} places but ids went {before} -> {after}")
-    return list(range(before + 1, after + 1))
+    return np.ascontiguousarray(desc, dtype=np.float32)
 
 
-def _last_id(conn: sqlite3.Connection) -> int:
-    row = conn.execute("SELECT seq FROM sqlite_sequence WHERE name = 'places'").fetchone()
-    return 0 if row is None else int(row[0])
+# -------------------------------------------------------------------------------------- places
+def insert_places(conn: sqlite3.Connection, rows: list[Row]) -> tuple[list[int], list[bool]]:
+    """Insert inside the caller's write transaction -> (id of each row, whether it is new).
+
+    A row whose (sequence, stamp_s) is already stored (a retried add, a repeated folder, a
+    resumed merge) is not inserted again: its existing id comes back.
+    """
+    ids, new = [], []
+    for row in rows:
+        cur = conn.execute(
+            "INSERT INTO places (sequence, stamp_s, descriptor, pose, cloud, robot, sensor) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (sequence, stamp_s) DO NOTHING",
+            row,
+        )
+        if cur.rowcount == 1:
+            ids.append(int(cur.lastrowid))
+            new.append(True)
+        else:
+            found = conn.execute(
+                "SELECT id FROM places WHERE sequence = ? AND stamp_s = ?", row[:2]
+            ).fetchone()
+            ids.append(int(found[0]))
+            new.append(False)
+    return ids, new
 
 
-def read_places(conn: sqlite3.Connection, dim: int, descriptors: bool) -> PlaceRows:
-    """Every place in id order; descriptors only when asked (the index file may hold them)."""
-    columns = "id, sequence, stamp_s" + (", descriptor" if descriptors else "")
-    rows = conn.execute(f"SELECT {columns} FROM places ORDER BY id").fetchall()
+def read_places(
+    conn: sqlite3.Connection, dim: int, after_id: int = 0, descriptors: bool = True
+) -> PlaceRows:
+    """Places with an id above ``after_id`` in id order; descriptors checked finite."""
+    columns_sql = "id, sequence, stamp_s" + (", descriptor" if descriptors else "")
+    rows = conn.execute(
+        f"SELECT {columns_sql} FROM places WHERE id > ? ORDER BY id", (after_id,)
+    ).fetchall()
     ids = np.array([r[0] for r in rows], dtype=np.int64)
     stamps = np.array([r[2] for r in rows], dtype=np.float64)
     desc = None
     if descriptors:
-        desc = np.frombuffer(b"".join(r[3] for r in rows), dtype="<f4").reshape(len(rows), dim)
-        desc = np.ascontiguousarray(desc, dtype=np.float32)
+        desc = decode_descriptors([r[3] for r in rows], dim, ids, "stored places")
     return PlaceRows(ids, [r[1] for r in rows], stamps, desc)
 
 
-def read_column(conn: sqlite3.Connection, place_id: int, column: str) -> object:
-    """One column (``pose`` or ``cloud``) of one place."""
-    if column not in ("pose", "cloud"):
-        raise ValueError(f"unknown place column {column!r}")
-    row = conn.execute(f"SELECT {column} FROM places WHERE id = ?", (place_id,)).fetchone()
+def read_details(
+    conn: sqlite3.Connection, place_id: int, with_robot: bool = True
+) -> tuple[bytes | None, str, str]:
+    """(pose blob, robot, sensor) of one place (schema 1, opened read-only: no robot columns)."""
+    extra = "robot, sensor" if with_robot else "'', ''"
+    row = conn.execute(f"SELECT pose, {extra} FROM places WHERE id = ?", (place_id,)).fetchone()
+    if row is None:
+        raise KeyError(f"no place with id {place_id}")
+    return row[0], row[1], row[2]
+
+
+def read_cloud(conn: sqlite3.Connection, place_id: int) -> bytes | None:
+    row = conn.execute("SELECT cloud FROM places WHERE id = ?", (place_id,)).fetchone()
     if row is None:
         raise KeyError(f"no place with id {place_id}")
     return row[0]
 
 
-def iter_places(conn: sqlite3.Connection, batch: int = 1024) -> Iterable[tuple]:
-    """(sequence, stamp_s, descriptor, pose, cloud) of every place in id order, in batches."""
+def iter_places(conn: sqlite3.Connection, batch: int = 1024) -> Iterator[tuple[list, list]]:
+    """(ids, rows as insert_places takes them) of every place in id order, ``batch`` at a time."""
+    extra = "robot, sensor" if "robot" in columns(conn) else "'', ''"
     last = -1
     while True:
         rows = conn.execute(
-            "SELECT id, sequence, stamp_s, descriptor, pose, cloud FROM places "
+            f"SELECT id, sequence, stamp_s, descriptor, pose, cloud, {extra} FROM places "
             "WHERE id > ? ORDER BY id LIMIT ?",
             (last, batch),
         ).fetchall()
         if not rows:
             return
         last = rows[-1][0]
-        for row in rows:
-            yield row[1:]
+        yield [r[0] for r in rows], [tuple(r[1:]) for r in rows]
