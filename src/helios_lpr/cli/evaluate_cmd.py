@@ -283,6 +283,11 @@ def evaluate_cmd(
             raise ValueError("--cache is for --method/--checkpoint; --descriptors is read as it is")
         full_cfg = load_config(config, set_)
         cfg = full_cfg.eval
+        if rerank > cfg.top_k:  # the protocol retrieves top_k candidates: no more to re-rank
+            raise ValueError(
+                f"--rerank {rerank} exceeds the {cfg.top_k} candidates each query retrieves "
+                f"(eval.top_k); use --rerank {cfg.top_k} or raise it with --set eval.top_k={rerank}"
+            )
         groups, pairs = _parse_groups(group), _parse_pairs(pair)
         if (db_pickle is None) != (query_pickle is None):
             raise ValueError("--db-pickle and --query-pickle go together")

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 import typer
 
-from helios_lpr.cli.app import app, fail
+from helios_lpr.cli.app import app, check_output, fail
+from helios_lpr.places.database import is_url
+
+TOKEN_OPTION = typer.Option(
+    None, "--token", envvar="HELIOS_TOKEN", help="Bearer token of a service URL (helios token add)."
+)
 
 places_app = typer.Typer(
     help="Persistent place database (SQLite + faiss) for loop closure: add scans, query them.",
@@ -31,7 +37,9 @@ def _scans(folder: Path):
 
 @places_app.command("add")
 def add_cmd(
-    database: Path = typer.Argument(..., help="SQLite file of the database (created if missing)."),
+    database: str = typer.Argument(
+        ..., help="SQLite file of the database (created if missing), or http://HOST:PORT."
+    ),
     folders: list[Path] = typer.Argument(..., help="<Place><NN>-<Sensor> benchmark folders."),
     method: str | None = typer.Option(
         None,
@@ -45,11 +53,16 @@ def add_cmd(
     clouds: bool = typer.Option(
         True, "--clouds/--no-clouds", help="Keep downsampled clouds for --verify queries."
     ),
+    robot: str = typer.Option("", "--robot", help="Robot name recorded with each place."),
+    token: str | None = TOKEN_OPTION,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Describe every scan of the folders (time order) and add it, named by its folder.
 
-    Scans already in the database (same folder and stamp) are skipped, so a stopped add resumes.
+    Scans already in the database (same folder and stamp) are skipped, so a stopped add resumes;
+    two adds of one folder at once store each scan once. The sensor recorded with each place is
+    the folder's <Sensor> part. A URL adds through a running `helios serve` (its method; the
+    robot is the token's).
 
     Examples:\n
       helios places add map.sqlite data/test/Town01-Ouster data/test/Town01-Aeva --method solid\n
@@ -60,24 +73,45 @@ def add_cmd(
     from tqdm import tqdm
 
     from helios_lpr.io import load_scan
-    from helios_lpr.places import PlaceDatabase
 
     try:
-        items = [(f.name, item) for f in folders for item in _scans(f)]
-        with PlaceDatabase.open(database, method=method, weights=weights) as db:
+        if is_url(database) and (method is not None or weights is not None):
+            raise ValueError(f"{database}: the service describes with its own method and weights")
+        unique = list(dict.fromkeys(f.resolve() for f in folders))  # `add DB F F` adds F once
+        items = [(f.name, item) for f in unique for item in _scans(f)]
+        with _open(database, method=method, weights=weights, token=token) as db:
             have = db.known_stamps()
             todo = [(name, it) for name, it in items if (name, it[2]) not in have]
             for name, (_, path, stamp_s, pose) in tqdm(
                 todo, desc="add", unit="scan", disable=not progress
             ):
-                db.add(load_scan(path, "benchmark"), stamp_s, name, pose, keep_cloud=clouds)
+                scan = load_scan(path, "benchmark")
+                db.add(
+                    scan, stamp_s, name, pose, keep_cloud=clouds, robot=robot, sensor=_sensor(name)
+                )
             total = len(db)
         typer.echo(
             f"added {len(todo)} scans ({len(items) - len(todo)} already there) from "
-            f"{len(folders)} folders; {database} holds {total} places"
+            f"{len(unique)} folders; {database} holds {total} places"
         )
     except (ValueError, OSError) as exc:
         fail(str(exc))
+
+
+def _sensor(folder_name: str) -> str:
+    """The <Sensor> of a <Place><NN>-<Sensor> folder name ("" without one)."""
+    return folder_name.rsplit("-", 1)[1] if "-" in folder_name else ""
+
+
+def _open(database: str, token: str | None = None, **kwargs: Any) -> Any:
+    """A file database (ValueError naming a missing one for readers) or a service client."""
+    from helios_lpr.places import PlaceDatabase
+
+    if is_url(database):
+        if not token:
+            raise ValueError(f"{database}: a service needs --token (or HELIOS_TOKEN)")
+        return PlaceDatabase.open(database, token=token)
+    return PlaceDatabase.open(Path(database), **kwargs)
 
 
 def _match_json(m: Any) -> dict[str, Any]:
@@ -99,7 +133,9 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
 
 @places_app.command("query")
 def query_cmd(
-    database: Path = typer.Argument(..., help="SQLite file of an existing place database."),
+    database: str = typer.Argument(
+        ..., help="SQLite file of an existing place database, or http://HOST:PORT."
+    ),
     folder: Path = typer.Argument(..., help="<Place><NN>-<Sensor> folder whose scans query it."),
     json_out: Path = typer.Option(..., "--json", help="Write the matches of every scan here."),
     k: int = typer.Option(5, "-k", "--k", help="Places per query."),
@@ -107,6 +143,7 @@ def query_cmd(
         30.0, "--exclude-recent-s", help="Skip the folder's own places newer than t - this."
     ),
     verify: bool = typer.Option(False, "--verify", help="GICP-verify and re-rank the k places."),
+    token: str | None = TOKEN_OPTION,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Query the database with every scan of a folder (time order); matches go to --json.
@@ -123,15 +160,15 @@ def query_cmd(
     from tqdm import tqdm
 
     from helios_lpr.io import load_scan
-    from helios_lpr.places import PlaceDatabase
 
+    check_output(json_out)  # before any query runs
     try:
-        if not database.is_file():
-            raise ValueError(f"{database}: no such place database (create it with places add)")
         if k < 1:
             raise ValueError(f"-k must be >= 1, got {k}")
+        if math.isnan(exclude_recent_s) or exclude_recent_s < 0:
+            raise ValueError(f"--exclude-recent-s must be >= 0 seconds, got {exclude_recent_s}")
         results = []
-        with PlaceDatabase.open(database, method=None) as db:
+        with _open(database, method=None, readonly=True, token=token) as db:
             for row, path, stamp_s, _ in tqdm(
                 list(_scans(folder)), desc="query", unit="scan", disable=not progress
             ):

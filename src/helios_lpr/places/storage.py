@@ -269,20 +269,21 @@ def insert_places(conn: sqlite3.Connection, rows: list[Row]) -> tuple[list[int],
     """
     ids, new = [], []
     for row in rows:
-        cur = conn.execute(
-            "INSERT INTO places (sequence, stamp_s, descriptor, pose, cloud, robot, sensor) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (sequence, stamp_s) DO NOTHING",
-            row,
-        )
-        if cur.rowcount == 1:
+        # looked up first (under the caller's write lock): an insert that conflicts would still
+        # use up an AUTOINCREMENT id and leave a gap
+        found = conn.execute(
+            "SELECT id FROM places WHERE sequence = ? AND stamp_s = ?", row[:2]
+        ).fetchone()
+        if found is None:
+            cur = conn.execute(
+                "INSERT INTO places (sequence, stamp_s, descriptor, pose, cloud, robot, sensor) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                row,
+            )
             ids.append(int(cur.lastrowid))
-            new.append(True)
         else:
-            found = conn.execute(
-                "SELECT id FROM places WHERE sequence = ? AND stamp_s = ?", row[:2]
-            ).fetchone()
             ids.append(int(found[0]))
-            new.append(False)
+        new.append(found is None)
     return ids, new
 
 

@@ -6,6 +6,10 @@ from the best. The score is the fitness after alignment: inlier pairs closer tha
 ``fine_distance_m`` over the smaller cloud's voxel count (capped at 1), i.e. the overlap of Eq. 3
 measured in the direction in which it is largest. The pose is ``T_candidate_query`` (4x4): it maps
 query-frame points into the candidate's sensor frame.
+
+Degenerate clouds score 0 before any registration: too few points, or a line or a plane, told by
+the spread (square roots of the covariance eigenvalues) of the cloud. A small line or disc fits
+inside any scene, so its fitness would otherwise beat real matches.
 """
 
 from __future__ import annotations
@@ -32,6 +36,9 @@ class VerifyConfig:
     fine_iterations: int = 10
     num_neighbors: int = 10  # covariance estimation
     num_threads: int = 1
+    min_points: int = 100  # fewer voxel centroids than this: not verifiable
+    min_spread_m: float = 2.0  # second principal spread below this: a line
+    min_thickness_m: float = 0.25  # third principal spread below this: a plane (scans: 1.5-3.3 m)
 
 
 @dataclass(frozen=True)
@@ -39,6 +46,7 @@ class Registration:
     score: float  # fitness in [0, 1]
     relative_pose: np.ndarray  # (4, 4) float64 T_candidate_query
     inliers: int
+    rejected: str = ""  # why the pair was not registered (a degenerate cloud), else ""
 
 
 def prepare_cloud(scan_m: np.ndarray, config: VerifyConfig = VerifyConfig()) -> np.ndarray:
@@ -53,6 +61,20 @@ def prepare_cloud(scan_m: np.ndarray, config: VerifyConfig = VerifyConfig()) -> 
     xyz = xyz[np.einsum("ij,ij->i", xyz, xyz) <= config.max_range_m**2]
     cloud = small_gicp.voxelgrid_sampling(small_gicp.PointCloud(xyz), config.voxel_m, 1)
     return np.ascontiguousarray(cloud.points()[:, :3], dtype=np.float64)
+
+
+def degeneracy(points_m: np.ndarray, config: VerifyConfig = VerifyConfig()) -> str:
+    """Why (M, 3) voxel centroids cannot be verified ("" when they can): too few, linear, planar."""
+    xyz = np.asarray(points_m, dtype=np.float64)[:, :3]
+    if len(xyz) < config.min_points:
+        return f"{len(xyz)} points (< {config.min_points})"
+    eigenvalues = np.linalg.eigvalsh(np.cov(xyz.T))  # ascending
+    thickness, spread, _ = np.sqrt(np.clip(eigenvalues, 0.0, None))
+    if spread < config.min_spread_m:
+        return f"linear (second spread {spread:.2f} m < {config.min_spread_m} m)"
+    if thickness < config.min_thickness_m:
+        return f"planar (third spread {thickness:.2f} m < {config.min_thickness_m} m)"
+    return ""
 
 
 class _Level:
@@ -75,6 +97,7 @@ class PreparedCloud:
     """A cloud ready for `register`: a coarse and a fine level (built once, reused per pair)."""
 
     def __init__(self, points_m: np.ndarray, config: VerifyConfig = VerifyConfig()) -> None:
+        self.degenerate = degeneracy(points_m, config)  # "" for a cloud worth registering
         self.coarse = _Level(points_m, config.coarse_voxel_m, config)
         self.fine = _Level(points_m, config.fine_voxel_m, config)
 
@@ -112,9 +135,12 @@ def register(
     query: PreparedCloud, candidate: PreparedCloud, config: VerifyConfig = VerifyConfig()
 ) -> Registration:
     """Align ``query`` (source) to ``candidate`` (target): the best yaw guess, refined."""
+    for name, cloud in (("query", query), ("candidate", candidate)):
+        if cloud.degenerate:
+            return Registration(0.0, np.eye(4), 0, f"{name}: {cloud.degenerate}")
     levels = (query.coarse, query.fine, candidate.coarse, candidate.fine)
     if min(level.size for level in levels) < config.num_neighbors:
-        return Registration(0.0, np.eye(4), 0)
+        return Registration(0.0, np.eye(4), 0, "too few voxels")
     coarse = [
         _align(
             candidate.coarse,
