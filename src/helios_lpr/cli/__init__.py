@@ -14,6 +14,7 @@ from helios_lpr.cli import (  # noqa: F401  (importing registers the commands)
     places_cmd,
     prepare_cmd,
     realism_cmd,
+    serve_cmd,
     simulate_cmd,
     train_cmd,
 )

@@ -122,6 +122,8 @@ def _match_json(m: Any) -> dict[str, Any]:
         "distance": m.distance,
         "score": m.score,
         "relative_pose": None if m.relative_pose is None else m.relative_pose.tolist(),
+        "robot": m.robot,
+        "sensor": m.sensor,
     }
 
 

@@ -337,13 +337,13 @@ class PlaceDatabase:
         not close a loop with where it just was. ``verify``: register the scan to each candidate
         (places stored without a cloud get score 0) and return them by fitness, best first.
         """
-        _check_query(k, exclude_recent_s)
+        check_query(k, exclude_recent_s)
         descriptor = self.method.describe([np.asarray(scan_m)])[0]
         matches = self.query_descriptor(descriptor, k, exclude_recent_s, sequence, stamp_s)
         if verify and matches:
             from helios_lpr.places.verify import prepare_cloud
 
-            matches = self._verified(prepare_cloud(scan_m, self.verify_config), matches)
+            matches = self.verified(prepare_cloud(scan_m, self.verify_config), matches)
         return matches
 
     def query_descriptor(
@@ -355,7 +355,7 @@ class PlaceDatabase:
         stamp_s: float | None = None,
     ) -> list[Match]:
         """`query` for a precomputed (D,) descriptor (no verification)."""
-        _check_query(k, exclude_recent_s)
+        check_query(k, exclude_recent_s)
         self.refresh()
         if len(self) == 0:
             return []
@@ -385,7 +385,8 @@ class PlaceDatabase:
             sensor=sensor,
         )
 
-    def _verified(self, query_cloud: np.ndarray, matches: list[Match]) -> list[Match]:
+    def verified(self, query_cloud: np.ndarray, matches: list[Match]) -> list[Match]:
+        """Register a prepared query cloud ((M, 3) metres) to each match; best fitness first."""
         from dataclasses import replace
 
         from helios_lpr.places.verify import PreparedCloud, register, rerank_order
@@ -445,7 +446,7 @@ class PlaceDatabase:
             self._conn = None
 
 
-def _check_query(k: int, exclude_recent_s: float) -> None:
+def check_query(k: int, exclude_recent_s: float) -> None:
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
     if math.isnan(exclude_recent_s) or exclude_recent_s < 0:
