@@ -193,3 +193,18 @@ def test_kill_during_merge_then_a_retry_stores_every_place_once(tmp_path):
             assert db.merge(other) == list(range(9, 9 + n))
             assert db.merge(other) == list(range(9, 9 + n))  # a second retry changes nothing
         assert len(db) == 8 + n == len(db.known_stamps())
+
+
+@pytest.mark.slow
+def test_two_places_add_commands_at_once_store_each_scan_once(tmp_path):
+    from _places_scenes import write_location
+
+    root = write_location(tmp_path / "town", 8)
+    path = tmp_path / "db.sqlite"
+    code = "import sys; from helios_lpr.cli import main; sys.argv[0] = 'helios'; main()"
+    args = ["places", "add", path, root / "Town01-Ouster", "--method", "solid", "--no-progress"]
+    procs = [_start(code, *args) for _ in range(2)]
+    for proc in procs:
+        _finish(proc)
+    with PlaceDatabase.open(path, method=None, readonly=True) as db:
+        assert len(db) == 8 == len(db.known_stamps())
