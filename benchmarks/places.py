@@ -51,7 +51,7 @@ def latency(size: int, queries: int, seed: int) -> dict[str, float]:
             db.add_descriptors(desc[i : i + 1], stamps[i : i + 1], names[i : i + 1])
         out["add_ms"] = 1e3 * (time.process_time() - start_cpu) / 100
         out["wall_add_ms"] = 1e3 * (time.perf_counter() - start) / 100
-        index, retriever = db._index, FaissRetriever()
+        index, retriever = db._index._vectors, FaissRetriever()  # the bare faiss index
         calls = {  # interleaved per probe, so that load bursts on a shared machine hit all alike
             "query_ms": lambda q: db.query_descriptor(q),
             "query_own_sequence_ms": lambda q: db.query_descriptor(q, sequence="Robot01-Ouster"),
