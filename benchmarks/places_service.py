@@ -55,20 +55,17 @@ def _free_port() -> int:
 
 
 def _serve(db: Path, tokens: Path, port: int) -> subprocess.Popen:
-    import httpx
+    from helios_lpr.places.client import wait_until_serving
 
     code = "import sys; from helios_lpr.cli import main; sys.argv[0] = 'helios'; main()"
     args = ["serve", str(db), "--tokens", str(tokens), "--host", "127.0.0.1", "--port", str(port)]
     proc = subprocess.Popen([sys.executable, "-c", code, *args], env={**os.environ})
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/health", timeout=2).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("helios serve did not answer /health")
+    try:
+        wait_until_serving(f"http://127.0.0.1:{port}", timeout_s=300)
+    except OSError:
+        proc.kill()
+        raise
+    return proc
 
 
 def _robot(url: str, token: str, robot: int, requests: int, seed: int, start, results) -> None:

@@ -8,7 +8,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -197,19 +196,18 @@ def _free_port() -> int:
 
 
 def _serve(db, tokens, port) -> subprocess.Popen:
+    from helios_lpr.places.client import wait_until_serving
+
     code = "import sys; from helios_lpr.cli import main; sys.argv[0] = 'helios'; main()"
     args = ["serve", str(db), "--tokens", str(tokens), "--port", str(port), "--method", "solid"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-c", code, *args], env=env)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/health", timeout=1).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            time.sleep(0.1)
-    proc.kill()
-    raise RuntimeError("helios serve did not answer /health")
+    try:
+        assert wait_until_serving(f"http://127.0.0.1:{port}") >= 0  # /health answers 200
+    except OSError:
+        proc.kill()
+        raise
+    return proc
 
 
 def test_kill_of_the_service_keeps_every_acknowledged_add_once(tmp_path, tokens):

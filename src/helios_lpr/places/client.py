@@ -210,6 +210,25 @@ def _scan(scan_m: np.ndarray) -> wire.Array:
     return wire.Array.of(scan, "<f8" if scan.dtype == np.float64 else "<f4")
 
 
+def wait_until_serving(url: str, timeout_s: float = 60.0) -> int:
+    """Poll ``URL/health`` until it answers 200; returns its place count (OSError on timeout)."""
+    import time
+
+    import httpx
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            response = httpx.get(f"{url.rstrip('/')}/health", timeout=2.0)
+            if response.status_code == 200:
+                return int(response.json()["places"])
+        except httpx.HTTPError:
+            pass
+        if time.monotonic() > deadline:
+            raise OSError(f"{url}: no answer from /health within {timeout_s:.0f} s")
+        time.sleep(0.1)
+
+
 def _json(model: Any) -> dict:
     return model.model_dump(mode="json", exclude_none=True)
 
