@@ -3,32 +3,19 @@
 from __future__ import annotations
 
 import re
-import shutil
-import struct
-import subprocess
-import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from _browser import chromium, needs_chromium, png_size_and_colours
 from _evaluation_helpers import make_location
 from helios_lpr.config import EvalConfig
 from helios_lpr.evaluation import evaluate, write_report
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 SENSORS = ("Aeva", "Avia", "Ouster", "Velodyne")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed")
-
-
-def _chromium(args: list[str], profile: Path, timeout_s: float = 60.0):
-    command = [
-        CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        f"--user-data-dir={profile}", *args,
-    ]  # fmt: skip
-    return subprocess.run(command, capture_output=True, text=True, timeout=timeout_s, check=False)
+pytestmark = needs_chromium()
 
 
 def _result(noise: float, rng: np.random.Generator):
@@ -47,22 +34,6 @@ def _result(noise: float, rng: np.random.Generator):
     return evaluate(desc, overlap, loc, EvalConfig(intra_min_database=5)), loc
 
 
-def _png_size_and_colours(path: Path) -> tuple[tuple[int, int], int]:
-    """(width, height) and the number of distinct byte values in the decoded image data of a PNG."""
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
-    width, height = struct.unpack(">II", data[16:24])
-    chunks, pos = [], 8
-    while pos < len(data):
-        (length,) = struct.unpack(">I", data[pos : pos + 4])
-        kind = data[pos + 4 : pos + 8]
-        if kind == b"IDAT":
-            chunks.append(data[pos + 8 : pos + 8 + length])
-        pos += 12 + length
-    raw = zlib.decompress(b"".join(chunks))
-    return (width, height), len(set(raw))
-
-
 @pytest.fixture(scope="module")
 def report(tmp_path_factory) -> Path:
     rng = np.random.default_rng(0)
@@ -77,7 +48,7 @@ def report(tmp_path_factory) -> Path:
 
 
 def test_report_dom_has_the_table_and_embedded_images(report, tmp_path):
-    done = _chromium(["--dump-dom", report.resolve().as_uri()], tmp_path / "profile")
+    done = chromium(["--dump-dom", report.resolve().as_uri()], tmp_path / "profile")
     assert done.returncode == 0, done.stderr[-2000:]
     dom = done.stdout
     assert "<table" in dom and "Ouster" in dom and "Aeva" in dom
@@ -89,9 +60,9 @@ def test_report_dom_has_the_table_and_embedded_images(report, tmp_path):
 
 def test_report_screenshot_is_a_non_blank_png(report, tmp_path):
     shot = tmp_path / "report.png"
-    done = _chromium([f"--screenshot={shot}", "--window-size=1400,2000", report.resolve().as_uri()],
+    done = chromium([f"--screenshot={shot}", "--window-size=1400,2000", report.resolve().as_uri()],
                      tmp_path / "profile")
     assert done.returncode == 0 and shot.exists(), done.stderr[-2000:]
-    (width, height), colours = _png_size_and_colours(shot)
+    (width, height), colours = png_size_and_colours(shot)
     assert (width, height) == (1400, 2000)
     assert colours > 16, "the screenshot is blank (a single colour)"
