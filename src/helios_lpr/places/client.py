@@ -93,10 +93,14 @@ class PlaceClient:
         sequence: str | None = None,
         verify: bool = False,
         stamp_s: float | None = None,
+        pose: np.ndarray | None = None,
     ) -> list[Match]:
-        """As `PlaceDatabase.query`: the service describes (and verifies) the scan."""
+        """As `PlaceDatabase.query`: the service describes (and verifies) the scan.
+
+        ``pose`` (4x4, optional): where the query was made, for the service's map page.
+        """
         return self._query(
-            {"scan": _scan(scan_m)},
+            {"scan": _scan(scan_m), "pose": _pose(pose)},
             k,
             exclude_recent_s,
             sequence,

@@ -403,6 +403,11 @@ class PlaceDatabase:
         order = rerank_order(np.array([m.score for m in out]), np.array([m.distance for m in out]))
         return [out[i] for i in order]
 
+    def positions(self) -> list[tuple]:
+        """(id, sequence, stamp_s, robot, sensor, x_m, y_m) of every place stored with a pose."""
+        with storage.errors(self.path, "read"):
+            return storage.read_positions(self._conn, self._with_robot)
+
     def cloud(self, place_id: int) -> np.ndarray | None:
         """The stored verification cloud ((M, 3) metres) of a place, or None."""
         blob = storage.read_cloud(self._conn, place_id)

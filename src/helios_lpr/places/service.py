@@ -13,22 +13,26 @@ committed, so an acknowledged place survives a kill of the service.
     GET  /v1/stamps        read       (sequence, stamp_s) of every place
     POST /v1/places        write      AddRequest -> {"ids": [...]}
     POST /v1/query         read       QueryRequest -> {"matches": [...]}
+    GET  /v1/map           read       places with a pose, the latest queries made with a pose
+    GET  /map                         the map page (HTML; its token goes in #token=...)
 """
 
 from __future__ import annotations
 
 import threading
+from collections import deque
 from typing import Any
 
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Request  # the serve extra
-from fastapi.responses import JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse
 
 from helios_lpr.places import wire
 from helios_lpr.places.database import Match, PlaceDatabase
 from helios_lpr.places.tokens import Grant, TokenStore
 
 DEFAULT_MAX_BODY_BYTES = 8 << 20  # a few 8192-point scans
+MAP_QUERIES = 200  # latest queries (with a pose) that the map shows
 
 
 class _TooLarge(Exception):
@@ -87,6 +91,7 @@ def create_app(
     """The FastAPI application serving ``db`` (which it does not close)."""
     app = FastAPI(title="helios-lpr places", docs_url=None, redoc_url=None)
     lock = threading.Lock()
+    recent: deque[wire.MapQuery] = deque(maxlen=MAP_QUERIES)
 
     def grant(request: Request) -> Grant:
         header = request.headers.get("authorization", "")
@@ -139,8 +144,26 @@ def create_app(
         return wire.AddResponse(ids=_add(db, lock, body.places, g.robot))
 
     @app.post("/v1/query")
-    def query(body: wire.QueryRequest, _: Grant = Depends(reader)) -> wire.QueryResponse:
-        return wire.QueryResponse(matches=[_match_out(m) for m in _query(db, lock, body)])
+    def query(body: wire.QueryRequest, g: Grant = Depends(reader)) -> wire.QueryResponse:
+        matches = _query(db, lock, body)
+        if body.pose is not None:
+            recent.append(_map_query(g.robot, body, matches))
+        return wire.QueryResponse(matches=[_match_out(m) for m in matches])
+
+    @app.get("/v1/map")
+    def map_data(_: Grant = Depends(reader)) -> wire.MapData:
+        with lock:
+            rows = db.positions()
+            queries = list(recent)
+        keys = ("id", "sequence", "stamp_s", "robot", "sensor", "x", "y")
+        places = [wire.MapPlace(**dict(zip(keys, r, strict=True))) for r in rows]
+        return wire.MapData(places=places, queries=queries)
+
+    @app.get("/map", response_class=HTMLResponse)
+    def map_page() -> str:
+        from helios_lpr.places.map_page import MAP_HTML
+
+        return MAP_HTML
 
     return BodyLimit(app, max_body_bytes)
 
@@ -198,6 +221,12 @@ def _query(db: PlaceDatabase, lock: threading.Lock, body: wire.QueryRequest) -> 
         if body.verify and matches:
             matches = db.verified(prepare_cloud(scan, db.verify_config), matches)
     return matches
+
+
+def _map_query(robot: str, body: wire.QueryRequest, matches: list[Match]) -> wire.MapQuery:
+    candidates = [wire.MapCandidate(id=m.id, distance=m.distance, score=m.score) for m in matches]
+    x, y = body.pose[3], body.pose[7]  # row-major 4x4: the translation's x and y
+    return wire.MapQuery(robot=robot, sequence=body.sequence, x=x, y=y, candidates=candidates)
 
 
 def _match_out(m: Match) -> wire.MatchOut:

@@ -335,3 +335,17 @@ def iter_places(conn: sqlite3.Connection, batch: int = 1024) -> Iterator[tuple[l
             return
         last = rows[-1][0]
         yield [r[0] for r in rows], [tuple(r[1:]) for r in rows]
+
+
+def read_positions(conn: sqlite3.Connection, with_robot: bool = True) -> list[tuple]:
+    """(id, sequence, stamp_s, robot, sensor, x_m, y_m) of every place stored with a pose."""
+    extra = "robot, sensor" if with_robot else "'', ''"
+    rows = conn.execute(
+        f"SELECT id, sequence, stamp_s, {extra}, pose FROM places "
+        "WHERE pose IS NOT NULL ORDER BY id"
+    ).fetchall()
+    out = []
+    for place_id, sequence, stamp_s, robot, sensor, blob in rows:
+        pose = decode_pose(blob)
+        out.append((place_id, sequence, stamp_s, robot, sensor, pose[0, 3], pose[1, 3]))
+    return out

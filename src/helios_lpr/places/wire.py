@@ -76,6 +76,7 @@ class QueryRequest(_Strict):
     sequence: str | None = Field(default=None, max_length=200)
     stamp_s: float | None = Field(default=None, allow_inf_nan=False)
     verify: bool = False
+    pose: list[float] | None = Field(default=None, min_length=16, max_length=16)  # for the map
 
 
 class MatchOut(_Strict):
@@ -106,3 +107,32 @@ class Info(_Strict):
 class Stamps(_Strict):
     sequences: list[str]
     stamps_s: list[float]
+
+
+class MapPlace(_Strict):
+    id: int
+    sequence: str
+    stamp_s: float
+    robot: str
+    sensor: str
+    x: float
+    y: float
+
+
+class MapCandidate(_Strict):
+    id: int
+    distance: float
+    score: float | None
+
+
+class MapQuery(_Strict):
+    robot: str
+    sequence: str | None
+    x: float
+    y: float
+    candidates: list[MapCandidate]
+
+
+class MapData(_Strict):
+    places: list[MapPlace]
+    queries: list[MapQuery]
