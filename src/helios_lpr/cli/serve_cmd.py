@@ -44,6 +44,9 @@ def serve_cmd(
         None, "--method", help="Method of a new database (an existing one: its recorded one)."
     ),
     weights: str | None = typer.Option(None, "--weights", help="Weights of a new model database."),
+    index: str = typer.Option(
+        "faiss", "--index", help="Descriptor index: faiss, or milvus:URI (a milvus-lite file)."
+    ),
     max_body_mb: float = typer.Option(8.0, "--max-body-mb", min=0.001, help="Largest request."),
     ssl_keyfile: Path | None = typer.Option(None, "--ssl-keyfile", help="TLS key (uvicorn)."),
     ssl_certfile: Path | None = typer.Option(None, "--ssl-certfile", help="TLS certificate."),
@@ -57,7 +60,8 @@ def serve_cmd(
       helios token add tokens.json --robot car1 --scope write\n
       helios serve map.sqlite --tokens tokens.json --method solid --port 8765\n
       helios serve map.sqlite --tokens tokens.json --host 0.0.0.0 --ssl-keyfile key.pem
-      --ssl-certfile cert.pem
+      --ssl-certfile cert.pem\n
+      helios serve map.sqlite --tokens tokens.json --index milvus:http://milvus:19530
     """
     try:
         import uvicorn
@@ -73,7 +77,7 @@ def serve_cmd(
         store = TokenStore(tokens)
         if (ssl_keyfile is None) != (ssl_certfile is None):
             raise ValueError("--ssl-keyfile and --ssl-certfile go together")
-        db = PlaceDatabase.open(database, method=method, weights=weights)
+        db = PlaceDatabase.open(database, method=method, weights=weights, index=index)
     except (ValueError, OSError) as exc:
         fail(str(exc))
     try:

@@ -27,6 +27,7 @@ import numpy as np
 from helios_lpr.places import storage
 from helios_lpr.places.index import PlaceIndex
 from helios_lpr.places.methods import PlaceMethod, load_method
+from helios_lpr.places.vectors import FaissStore, open_store
 from helios_lpr.places.verify import VerifyConfig
 
 
@@ -53,10 +54,16 @@ class PlaceDatabase:
     """Places of one method in SQLite + an in-memory index; use `PlaceDatabase.open`."""
 
     def __init__(
-        self, path: Path, conn: Any, method: PlaceMethod, verify: VerifyConfig, readonly: bool
+        self,
+        path: Path,
+        conn: Any,
+        method: PlaceMethod,
+        verify: VerifyConfig,
+        readonly: bool,
+        index: str = "faiss",
     ) -> None:
         self.path, self._conn, self.method, self.verify_config = path, conn, method, verify
-        self.readonly = readonly
+        self.readonly, self.index_spec = readonly, index
         self._with_robot = "robot" in storage.columns(conn)  # False: schema 1 opened read-only
         self._index: PlaceIndex | None = None  # None until the first place fixes the dimension
         self._index_fresh = False  # True when PATH.faiss already holds exactly this index
@@ -72,6 +79,7 @@ class PlaceDatabase:
         verify_config: VerifyConfig | None = None,
         readonly: bool = False,
         token: str | None = None,
+        index: str = "faiss",
     ) -> Any:
         """Create or reopen the database at ``path`` (a SQLite file), or connect to a service.
 
@@ -80,11 +88,15 @@ class PlaceDatabase:
         creates). A reopen with another method or other weights than the recorded ones raises
         ValueError. ``readonly``: never write (queries only). ``path`` ``http://HOST:PORT``: a
         `PlaceClient` of a running ``helios serve`` with the same methods (``token`` required).
+        ``index``: where descriptors are searched, ``faiss`` (in memory, PATH.faiss) or
+        ``milvus:URI`` (a milvus-lite file or a Milvus server; `vectors`).
         """
         if is_url(path):
             from helios_lpr.places.client import PlaceClient
 
             return PlaceClient(str(path), token=token)
+        if index != "faiss" and not index.startswith("milvus:"):
+            raise ValueError(f"unknown descriptor index {index!r}: faiss or milvus:URI")
         path = Path(path)
         created = None
         if method is not None and not readonly and not path.exists():
@@ -95,7 +107,8 @@ class PlaceDatabase:
         try:
             meta = storage.read_meta(conn)
             place_method = _checked_method(path, meta, method, weights, created)
-            return cls(path, conn, place_method, verify_config or VerifyConfig(), readonly)
+            verify = verify_config or VerifyConfig()
+            return cls(path, conn, place_method, verify, readonly, index)
         except BaseException:
             conn.close()
             raise
@@ -248,9 +261,9 @@ class PlaceDatabase:
                     )
                     ids += got
         except BaseException:
-            self._index, self._index_fresh = None, False  # drop the rolled-back places
+            self._close_index()  # drop the rolled-back places
             with contextlib.suppress(Exception):
-                self.refresh()
+                self._load()
             raise
         self._index_fresh = False
         return ids
@@ -263,7 +276,7 @@ class PlaceDatabase:
         """The index (made, and the dimension recorded, by the first place) for ``dim`` values."""
         if self._index is None:
             storage.put_meta(self._conn, {"dim": str(dim)})  # inside the caller's transaction
-            self._index = PlaceIndex(dim, self.method.search)
+            self._index = PlaceIndex(dim, self.method.search, self._vector_store(dim)[0])
         elif dim != self._index.dim:
             raise ValueError(
                 f"{self.path}: descriptors of {dim} values, the database has {self._index.dim}"
@@ -273,19 +286,38 @@ class PlaceDatabase:
     # ---------------------------------------------------------------------------------- reading
     def _load(self) -> None:
         """Metadata, rows and index in one snapshot of the file."""
-        self._index, self._index_fresh = None, False
+        self._close_index()
         with storage.errors(self.path, "read"), storage.snapshot(self._conn):
             meta = storage.read_meta(self._conn)
             if "dim" not in meta:
                 return
             dim = int(meta["dim"])
             rows = storage.read_places(self._conn, dim, descriptors=False)
-            vectors, covered = self._trusted_index_file(meta, rows.ids, dim)
-            index = PlaceIndex(dim, self.method.search, vectors)
+            store, covered = self._vector_store(dim, meta, rows.ids)
+            index = PlaceIndex(dim, self.method.search, store)
             index.add_places(rows.ids, rows.sequences, rows.stamps_s)
             after = int(rows.ids[covered - 1]) if covered else 0
-            index.add_vectors(storage.read_places(self._conn, dim, after).descriptors)
+            rest = storage.read_places(self._conn, dim, after)
+            index.add_vectors(rest.descriptors, rest.ids)
         self._index, self._index_fresh = index, covered == len(rows.ids)
+
+    def _close_index(self) -> None:
+        if self._index is not None:
+            self._index.close()
+        self._index, self._index_fresh = None, False
+
+    def _vector_store(
+        self, dim: int, meta: dict[str, str] | None = None, ids: np.ndarray | None = None
+    ):
+        """(vector store, how many of the places ``ids`` it already holds) for this database."""
+        if self.method.search is not None:
+            return None, 0
+        if self.index_spec != "faiss":  # Milvus: one collection per database file
+            where = hashlib.sha1(str(self.path.resolve()).encode()).hexdigest()[:10]
+            store = open_store(self.index_spec, dim, f"{self.path.stem}_{where}")
+            return store, store.keep_rows(np.zeros(0, np.int64) if ids is None else ids)
+        vectors, covered = (None, 0) if ids is None else self._trusted_index_file(meta, ids, dim)
+        return FaissStore(dim, vectors), covered
 
     def _trusted_index_file(self, meta: dict[str, str], ids: np.ndarray, dim: int):
         """(faiss index, rows it covers) from PATH.faiss when it is this database's, else (None, 0).
@@ -293,9 +325,7 @@ class PlaceDatabase:
         The file may cover the first places only (others added since it was written).
         """
         count = int(meta.get("index_count", "0"))
-        if self.method.search is not None or not 0 < count <= len(ids):
-            return None, 0
-        if meta.get("index_last_id") != str(int(ids[count - 1])):
+        if not 0 < count <= len(ids) or meta.get("index_last_id") != str(int(ids[count - 1])):
             return None, 0
         try:
             data = self.index_path.read_bytes()  # hashed and parsed from the same bytes
@@ -303,17 +333,15 @@ class PlaceDatabase:
             return None, 0
         if hashlib.sha256(data).hexdigest() != meta.get("index_sha256"):
             return None, 0
-        vectors = PlaceIndex.deserialize(data)
+        vectors = FaissStore.deserialize(data)
         return (vectors, count) if (vectors.ntotal, vectors.d) == (count, dim) else (None, 0)
 
     def refresh(self) -> int:
         """Catch up with the places other processes stored since; returns how many arrived."""
-        with storage.errors(self.path, "read"), storage.snapshot(self._conn):
-            if self._index is None:
-                dim = storage.read_meta(self._conn).get("dim")
-                if dim is None:
-                    return 0
-                self._index = PlaceIndex(int(dim), self.method.search)
+        if self._index is None:
+            self._load()
+            return len(self)
+        with storage.errors(self.path, "read"):
             rows = storage.read_places(self._conn, self._index.dim, self._index.last_id)
         if len(rows.ids):
             self._index.append(rows.ids, rows.sequences, rows.stamps_s, rows.descriptors)
@@ -425,9 +453,9 @@ class PlaceDatabase:
 
         with storage.errors(self.path, "write the index of"), storage.transaction(self._conn):
             self.refresh()
-            if self._index is None:
-                return
-            data = self._index.serialize()
+            data = None if self._index is None else self._index.serialize()
+            if data is None:
+                return  # no place yet, or a store that keeps itself (Milvus)
             with atomic_path(self.index_path) as tmp:  # a reader never sees half an index file
                 tmp.write_bytes(data)
             storage.put_meta(
@@ -447,6 +475,7 @@ class PlaceDatabase:
         try:
             self.save_index()
         finally:
+            self._close_index()
             self._conn.close()
             self._conn = None
 

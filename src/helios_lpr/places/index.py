@@ -1,9 +1,9 @@
 """The searchable part of a place database: places in id order and their descriptors, in memory.
 
 Rows of the index are places in id order (ids only grow, places are never removed), so an index
-that knows the first N places catches up by appending the places after its last id. Search is an
-exact flat faiss index (squared L2), or the method's own search over the descriptor array (Scan
-Context); ties resolve by id, as in `helios evaluate`.
+that knows the first N places catches up by appending the places after its last id. Search goes to
+a `vectors.VectorStore` (faiss flat by default, or Milvus; squared L2), or the method's own search
+over the descriptor array (Scan Context); ties resolve by id, as in `helios evaluate`.
 """
 
 from __future__ import annotations
@@ -13,29 +13,30 @@ from typing import Any
 
 import numpy as np
 
-_TIE_MARGIN = 8  # extra neighbours asked from faiss so that ties resolve by id (as `evaluate`)
-_FILTER_AFTER = 2048  # up to this many excluded places are filtered from a longer result list
+from helios_lpr.places.vectors import FaissStore, VectorStore
 
 OwnSearch = Callable[[np.ndarray, np.ndarray, int], tuple[np.ndarray, np.ndarray]]
 
 
 class PlaceIndex:
-    """Ids, sequences, stamps and descriptors of places in id order, with k-NN search."""
+    """Ids, sequences, stamps and descriptors of places in id order, with k-NN search.
 
-    def __init__(self, dim: int, own_search: OwnSearch | None = None, vectors: Any = None) -> None:
+    ``store``: a `vectors.VectorStore` (faiss or Milvus); with ``own_search`` (Scan Context) the
+    descriptors stay a numpy array searched by the method itself.
+    """
+
+    def __init__(
+        self, dim: int, own_search: OwnSearch | None = None, store: VectorStore | None = None
+    ) -> None:
         self.dim, self._own_search = dim, own_search
         self.ids = np.zeros(0, np.int64)
         self.sequences: list[str] = []
         self.stamps_s = np.zeros(0, np.float64)
         self._rows_of: dict[str, list[int]] = {}  # sequence -> its rows, in id order
-        self._vectors = vectors if vectors is not None else self._empty()
-
-    def _empty(self) -> Any:
-        if self._own_search is not None:
-            return np.zeros((0, self.dim), np.float32)
-        import faiss
-
-        return faiss.IndexFlatL2(self.dim)
+        if own_search is not None:
+            self._vectors: Any = np.zeros((0, dim), np.float32)
+        else:
+            self._vectors = store if store is not None else FaissStore(dim)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -43,11 +44,6 @@ class PlaceIndex:
     @property
     def last_id(self) -> int:
         return int(self.ids[-1]) if len(self.ids) else 0
-
-    @property
-    def vector_count(self) -> int:
-        own = self._own_search is not None
-        return len(self._vectors) if own else int(self._vectors.ntotal)
 
     def add_places(
         self, ids: np.ndarray, sequences: Sequence[str], stamps_s: Sequence[float]
@@ -61,31 +57,25 @@ class PlaceIndex:
         self.sequences += list(sequences)
         self.stamps_s = np.concatenate([self.stamps_s, np.asarray(stamps_s, np.float64)])
 
-    def add_vectors(self, desc: np.ndarray) -> None:
+    def add_vectors(self, desc: np.ndarray, place_ids: np.ndarray) -> None:
+        """(B, D) descriptors of the places ``place_ids`` (already in `add_places`)."""
         desc = np.ascontiguousarray(desc, dtype=np.float32).reshape(-1, self.dim)
         if self._own_search is not None:
             self._vectors = np.concatenate([self._vectors, desc])
         else:
-            self._vectors.add(desc)
+            self._vectors.add(desc, np.asarray(place_ids, np.int64))
 
     def append(self, ids: np.ndarray, sequences: Sequence[str], stamps_s, desc: np.ndarray) -> None:
         self.add_places(ids, sequences, stamps_s)
-        self.add_vectors(desc)
+        self.add_vectors(desc, ids)
 
-    # ------------------------------------------------------------------------------ file form
     def serialize(self) -> bytes | None:
-        """The faiss index as bytes (None for a method's own search: rebuilt from SQLite)."""
-        if self._own_search is not None:
-            return None
-        import faiss
+        """The faiss index as bytes (None: rebuilt from SQLite, or kept by Milvus)."""
+        return None if self._own_search is not None else self._vectors.serialize()
 
-        return faiss.serialize_index(self._vectors).tobytes()
-
-    @staticmethod
-    def deserialize(data: bytes) -> Any:
-        import faiss
-
-        return faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8))
+    def close(self) -> None:
+        if self._own_search is None:
+            self._vectors.close()
 
     # --------------------------------------------------------------------------------- search
     def excluded_rows(
@@ -106,31 +96,10 @@ class PlaceIndex:
         if allowed <= 0:
             return np.zeros(0, np.int64), np.zeros(0, np.float32)
         k = min(k, allowed)
-        if self._own_search is not None:  # the method's own retrieval (Scan Context)
-            keep = np.ones(len(self), bool)
-            keep[excluded] = False
-            rows = np.flatnonzero(keep)
-            idx, dist = self._own_search(self._vectors[rows], query, k)
-            return rows[idx[0]], dist[0]
-        return self._faiss_search(query, k, excluded)
-
-    def _faiss_search(self, query: np.ndarray, k: int, excluded: np.ndarray):
-        import faiss
-
-        from helios_lpr.evaluation.retrieval import finish_candidates
-
-        k_ask = min(len(self) - len(excluded), k + _TIE_MARGIN)
-        params = None
-        if len(excluded) > _FILTER_AFTER:  # many: faiss skips them (slower per row)
-            inner = faiss.IDSelectorBatch(np.ascontiguousarray(excluded, dtype=np.int64))
-            params = faiss.SearchParameters(sel=faiss.IDSelectorNot(inner))
-        elif len(excluded):  # a few: ask for that many more and drop them
-            k_ask = min(len(self), k_ask + len(excluded))
-        distances, rows = self._vectors.search(query, k_ask, params=params)  # (1, k_ask)
-        found = (rows[0] >= 0) & ~np.isin(rows[0], excluded)
-        cand = rows[0][found]
-        vectors = self._vectors.reconstruct_batch(cand)  # (C, D): the exact tie rule of evaluate
-        local, dist = finish_candidates(
-            vectors, query, np.arange(len(cand))[None], distances[:, found], "l2", k
-        )
-        return cand[local[0]], dist[0]
+        if self._own_search is None:
+            return self._vectors.search(query, k, excluded)
+        keep = np.ones(len(self), bool)  # the method's own retrieval (Scan Context)
+        keep[excluded] = False
+        rows = np.flatnonzero(keep)
+        idx, dist = self._own_search(self._vectors[rows], query, k)
+        return rows[idx[0]], dist[0]
