@@ -263,3 +263,48 @@ def test_evaluate_refuses_a_rerank_depth_above_top_k(tmp_path):
         "--rerank 100",
         "30 candidates",
     )
+
+
+# ------------------------------------------------------------------------- schema 1 files
+_SCHEMA_1 = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE places (id INTEGER PRIMARY KEY AUTOINCREMENT, sequence TEXT NOT NULL,
+    stamp_s REAL NOT NULL, descriptor BLOB NOT NULL, pose BLOB, cloud BLOB);
+CREATE INDEX places_by_sequence ON places (sequence, stamp_s);
+"""
+
+
+def _schema_1(path, stamps):
+    conn = sqlite3.connect(path)
+    conn.executescript(_SCHEMA_1)
+    meta = {"schema": "1", "method": "solid", "identity": "solid", "weights": "", "dim": str(DIM)}
+    conn.executemany("INSERT INTO meta VALUES (?, ?)", list(meta.items()))
+    blob = np.ones(DIM, "<f4").tobytes()
+    conn.executemany(
+        "INSERT INTO places (sequence, stamp_s, descriptor) VALUES ('a', ?, ?)",
+        [(s, blob) for s in stamps],
+    )
+    conn.commit()
+    conn.close()
+
+
+def test_a_schema_1_database_is_read_as_it_is_and_upgraded_by_a_writer(tmp_path):
+    path = tmp_path / "old.sqlite"
+    _schema_1(path, [0.0, 1.0])
+    with PlaceDatabase.open(path, method=None, readonly=True) as db:
+        assert db.query_descriptor(np.ones(DIM), k=1)[0].robot == ""
+    with PlaceDatabase.open(path, method=None) as db:  # upgraded: robot, sensor, unique places
+        assert db.add_descriptors(np.ones((2, DIM)), [1.0, 2.0], ["a", "a"], sensor="Avia") == [
+            2,
+            3,
+        ]
+    conn = sqlite3.connect(path)
+    assert conn.execute("SELECT value FROM meta WHERE key = 'schema'").fetchone() == ("2",)
+    assert conn.execute("SELECT sensor FROM places WHERE id = 3").fetchone() == ("Avia",)
+
+
+def test_a_schema_1_database_holding_a_place_twice_is_refused_with_the_reason(tmp_path):
+    path = tmp_path / "old.sqlite"
+    _schema_1(path, [0.0, 0.0])
+    with pytest.raises(ValueError, match="stored twice"):
+        PlaceDatabase.open(path, method=None)
