@@ -230,3 +230,13 @@ def test_kill_of_the_service_keeps_every_acknowledged_add_once(tmp_path, tokens)
     finally:
         server.terminate()
         server.wait(timeout=30)
+
+
+def test_serve_refuses_a_missing_token_file_or_database_before_listening(tmp_path, tokens):
+    path, _, _ = tokens
+    db = tmp_path / "none.sqlite"
+    missing = runner.invoke(app, ["serve", str(db), "--tokens", str(tmp_path / "t.json")])
+    assert missing.exit_code == 2 and "no token file" in missing.output
+    no_db = runner.invoke(app, ["serve", str(db), "--tokens", str(path)])
+    assert no_db.exit_code == 2 and "no such place database" in no_db.output
+    assert not db.exists()
