@@ -3,6 +3,8 @@ file database's faiss matches, reopens with its collection and refuses what fais
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,9 @@ pytest.importorskip("pymilvus")
 pytest.importorskip("milvus_lite")
 
 from helios_lpr.places import PlaceDatabase  # noqa: E402
+
+# milvus-lite stops its servers at exit and logs it at INFO, after pytest closed the streams
+logging.getLogger("milvus_lite").setLevel(logging.WARNING)
 
 DIM = 32
 
