@@ -4,7 +4,8 @@
 its own token, add and query synthetic 256-d descriptors (HeLiOS-S's size) at once, a fixed number
 of requests each, against a service whose database already holds N places. Reference: the same
 requests, one after another, through the file API in one process (`PlaceDatabase` on a copy of
-the same database). Then a crash check: robots add until the service is killed with SIGKILL; the
+the same database); and one client alone, one request after another, before the robots start.
+Then a crash check: robots add until the service is killed with SIGKILL; the
 service is restarted, and every add it had acknowledged must be stored once, under its id.
 
     python benchmarks/places_service.py --sizes 10000,100000 --requests 100
@@ -21,6 +22,7 @@ import os
 import shutil
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -68,7 +70,9 @@ def _serve(db: Path, tokens: Path, port: int) -> subprocess.Popen:
     return proc
 
 
-def _robot(url: str, token: str, robot: int, requests: int, seed: int, start, results) -> None:
+def _robot(
+    url: str, token: str, robot: int, requests: int, seed: int, ready, start, results
+) -> None:
     """Alternate add and query; report (kind, seconds) per request."""
     from helios_lpr.places import PlaceDatabase
 
@@ -76,6 +80,7 @@ def _robot(url: str, token: str, robot: int, requests: int, seed: int, start, re
     rng = np.random.default_rng(seed + robot)
     timings: list[tuple[str, float]] = []
     with PlaceDatabase.open(url, token=token) as client:
+        ready.put(robot)
         start.wait()
         for i in range(requests):
             desc = rng.standard_normal(DIM).astype(np.float32)
@@ -87,6 +92,29 @@ def _robot(url: str, token: str, robot: int, requests: int, seed: int, start, re
                 client.query_descriptor(desc, k=5, sequence=f"{name}-{sensor}")
                 timings.append(("query", time.perf_counter() - t0))
     results.put(timings)
+
+
+def _single_client(url: str, token: str, requests: int, seed: int) -> dict[str, float]:
+    """Median ms per request of one client alone, one request after another, per kind."""
+    import httpx
+
+    from helios_lpr.places import PlaceDatabase
+
+    rng = np.random.default_rng(seed + 100)
+    times: dict[str, list[float]] = {"health": [], "add": [], "query": []}
+    with PlaceDatabase.open(url, token=token) as client, httpx.Client() as plain:
+        for i in range(requests):
+            desc = rng.standard_normal(DIM).astype(np.float32)
+            for kind in times:
+                t0 = time.perf_counter()
+                if kind == "health":
+                    plain.get(f"{url}/health")
+                elif kind == "add":
+                    client.add_descriptors(desc[None], [float(i)], ["Solo-Ouster"])
+                else:
+                    client.query_descriptor(desc, k=5, sequence="Solo-Ouster")
+                times[kind].append(1e3 * (time.perf_counter() - t0))
+    return {f"single_client_{k}_ms": statistics.median(v) for k, v in times.items()}
 
 
 def _direct(path: Path, requests: int, seed: int) -> float:
@@ -130,25 +158,20 @@ def load(size: int, requests: int, seed: int) -> dict:
         port = _free_port()
         server = _serve(db, tokens, port)
         try:
-            start, results = ctx.Event(), ctx.Queue()
+            single = _single_client(f"http://127.0.0.1:{port}", secrets[0], 50, seed)
+            ready, start, results = ctx.Queue(), ctx.Event(), ctx.Queue()
+            url = f"http://127.0.0.1:{port}"
             procs = [
                 ctx.Process(
                     target=_robot,
-                    args=(
-                        f"http://127.0.0.1:{port}",
-                        secrets[r],
-                        r,
-                        requests,
-                        seed,
-                        start,
-                        results,
-                    ),
+                    args=(url, secrets[r], r, requests, seed, ready, start, results),
                 )
                 for r in range(len(ROBOTS))
             ]
             for p in procs:
                 p.start()
-            time.sleep(5.0)  # every robot connected (open checks its token) before the start
+            for _ in procs:  # every robot started and connected (its token checked) first
+                ready.get(timeout=600)
             t0 = time.perf_counter()
             start.set()
             timings = [t for _ in procs for t in results.get(timeout=600)]
@@ -175,6 +198,7 @@ def load(size: int, requests: int, seed: int) -> dict:
         "service_requests_per_s": service_rate,
         "direct_requests_per_s": direct,
         "ratio_service_over_direct": service_rate / direct,
+        **single,
     }
 
 
