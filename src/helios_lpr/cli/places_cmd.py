@@ -153,7 +153,8 @@ def query_cmd(
     A folder that is itself in the database does not match its own last --exclude-recent-s
     seconds (loop closure within a drive). OUT.json = {"database", "method", "queries": [{"row",
     "path", "stamp_s", "matches": [{"id", "sequence", "stamp_s", "distance", "score",
-    "relative_pose" (4x4 T_candidate_query or null)}]}]}.
+    "relative_pose" (4x4 T_candidate_query or null), "robot", "sensor"}]}]}. A URL queries a
+    running `helios serve` (--token).
 
     Examples:\n
       helios places query map.sqlite data/test/Town02-Velodyne --json town02.json\n
