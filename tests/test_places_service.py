@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -240,3 +241,35 @@ def test_serve_refuses_a_missing_token_file_or_database_before_listening(tmp_pat
     no_db = runner.invoke(app, ["serve", str(db), "--tokens", str(path)])
     assert no_db.exit_code == 2 and "no such place database" in no_db.output
     assert not db.exists()
+
+
+def test_the_service_speaks_tls_with_uvicorns_certificate_options(tmp_path, tokens, monkeypatch):
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        pytest.skip("openssl is not installed")
+    path, write, _ = tokens
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(
+        [openssl, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", key, "-out", cert,
+         "-days", "1", "-subj", "/CN=127.0.0.1", "-addext", "subjectAltName=IP:127.0.0.1"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    port = _free_port()
+    code = "import sys; from helios_lpr.cli import main; sys.argv[0] = 'helios'; main()"
+    args = ["serve", tmp_path / "db.sqlite", "--tokens", path, "--port", port, "--method", "solid",
+            "--ssl-keyfile", key, "--ssl-certfile", cert]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "SSL_CERT_FILE": str(cert)}
+    proc = subprocess.Popen([sys.executable, "-c", code, *map(str, args)], env=env)
+    monkeypatch.setenv("SSL_CERT_FILE", str(cert))  # the client trusts the test's certificate
+    try:
+        from helios_lpr.places.client import wait_until_serving
+
+        url = f"https://127.0.0.1:{port}"
+        assert wait_until_serving(url) == 0
+        with pytest.raises(OSError):  # plain HTTP is not served
+            PlaceDatabase.open(f"http://127.0.0.1:{port}", token=write)
+        with PlaceDatabase.open(url, token=write) as client:
+            assert client.add_descriptors(np.ones((1, DIM)), [0.0], ["a"]) == [1]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
