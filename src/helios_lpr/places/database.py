@@ -413,16 +413,25 @@ class PlaceDatabase:
             sensor=sensor,
         )
 
-    def verified(self, query_cloud: np.ndarray, matches: list[Match]) -> list[Match]:
-        """Register a prepared query cloud ((M, 3) metres) to each match; best fitness first."""
+    def verified(
+        self,
+        query_cloud: np.ndarray,
+        matches: list[Match],
+        clouds: list[np.ndarray | None] | None = None,
+    ) -> list[Match]:
+        """Register a prepared query cloud ((M, 3) metres) to each match; best fitness first.
+
+        ``clouds``: the matches' stored clouds, read beforehand (the service reads them under its
+        lock and registers outside it); None reads them here.
+        """
         from dataclasses import replace
 
         from helios_lpr.places.verify import PreparedCloud, register, rerank_order
 
+        clouds = [self.cloud(m.id) for m in matches] if clouds is None else clouds
         source = PreparedCloud(query_cloud, self.verify_config)
         out = []
-        for m in matches:
-            cloud = self.cloud(m.id)
+        for m, cloud in zip(matches, clouds, strict=True):
             if cloud is None:
                 out.append(replace(m, score=0.0))
                 continue

@@ -1,8 +1,8 @@
 """`helios serve`: one place database as an HTTP service for a fleet of robots (FastAPI).
 
 Imported by `helios serve` only (FastAPI is the ``serve`` extra). The service owns the
-database (one process, one writer handle; calls are serialised by a lock, scans are described
-outside it). Every route but ``/health`` needs ``Authorization: Bearer
+database (one process, one writer handle; database calls are serialised by a lock, scans are
+described and registered outside it). Every route but ``/health`` needs ``Authorization: Bearer
 TOKEN`` from the token file: 401 without a known token, 403 for a read token writing. Bodies
 above ``max_body_bytes`` are refused with 413 before they are read whole. A place's robot is the
 token's robot, never what the request claims. An add answers only after its transaction
@@ -218,8 +218,9 @@ def _query(db: PlaceDatabase, lock: threading.Lock, body: wire.QueryRequest) -> 
         matches = db.query_descriptor(
             descriptor.reshape(-1), body.k, body.exclude_recent_s, body.sequence, body.stamp_s
         )
-        if body.verify and matches:
-            matches = db.verified(prepare_cloud(scan, db.verify_config), matches)
+        clouds = [db.cloud(m.id) for m in matches] if body.verify else []
+    if body.verify and matches:  # registrations (100s of ms) outside the lock: adds go on
+        matches = db.verified(prepare_cloud(scan, db.verify_config), matches, clouds)
     return matches
 
 
