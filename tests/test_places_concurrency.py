@@ -51,6 +51,10 @@ _WRITER = """
     path, n, save_every = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
     desc = np.random.default_rng(0).standard_normal((n, 16)).astype(np.float32)
     ids = []
+    if len(sys.argv) > 4:  # start together: wait for the test's go file (imports done)
+        import os, time
+        while not os.path.exists(sys.argv[4]):
+            time.sleep(0.005)
     with PlaceDatabase.open(path, method="solid") as db:
         for i in range(n):
             ids += db.add_descriptors(desc[i : i + 1], [float(i)], ["Robot01-Ouster"])
@@ -61,8 +65,10 @@ _WRITER = """
 
 
 def test_two_writers_adding_the_same_places_store_each_once_with_the_same_ids(tmp_path):
-    path, n = tmp_path / "db.sqlite", 150
-    procs = [_start(_WRITER, path, n, 0) for _ in range(2)]  # both race to create the file too
+    path, n, go = tmp_path / "db.sqlite", 600, tmp_path / "go"
+    procs = [_start(_WRITER, path, n, 0, go) for _ in range(2)]
+    time.sleep(1.0)
+    go.touch()  # both race to create the file, then to add
     lists = [list(map(int, _finish(p).split())) for p in procs]
     assert lists[0] == lists[1] and len(set(lists[0])) == n
     with PlaceDatabase.open(path, method=None, readonly=True) as db:
@@ -74,11 +80,11 @@ def test_two_writers_adding_the_same_places_store_each_once_with_the_same_ids(tm
 
 
 def test_readers_beside_a_writer_always_find_a_place_by_its_own_descriptor(tmp_path):
-    path, n = tmp_path / "db.sqlite", 600
+    path, n = tmp_path / "db.sqlite", 2000
     writer = _start(_WRITER, path, n, 40)
     seen_ids = [int(writer.stdout.readline()) for _ in range(5)]
     desc, rng, opens = _descriptors(n), np.random.default_rng(1), 0
-    while writer.poll() is None and opens < 60:
+    while (writer.poll() is None or opens < 5) and opens < 60:
         with PlaceDatabase.open(path, method=None, readonly=True) as db:
             ids = db.ids
             for row in rng.choice(len(ids), min(4, len(ids)), replace=False):
@@ -152,8 +158,10 @@ def test_kill_during_add_then_a_retry_keeps_every_acknowledged_place_once(tmp_pa
     desc = _descriptors(40)
     with PlaceDatabase.open(path, method=None) as db:
         assert set(acknowledged) <= set(db.ids.tolist())
+        stored = len(db)  # the writer may have gone on past the 30 ids read before the kill
         retried = db.add_descriptors(desc, np.arange(40.0), ["Robot01-Ouster"] * 40)
-        assert retried[:30] == acknowledged and len(db) == 40 == len(set(db.ids.tolist()))
+        assert retried[:30] == acknowledged and retried == list(range(1, 41))
+        assert len(db) == max(40, stored) == len(db.known_stamps())
 
 
 _MERGER = """
