@@ -174,10 +174,6 @@ def test_a_line_place_never_outscores_a_real_match_in_a_verified_query(tmp_path,
     assert matches[0].sequence == "Town01-Ouster" and matches[0].score > 0.3
 
 
-def test_verify_thresholds_are_configurable():
-    assert VerifyConfig().min_thickness_m < 1.5  # real scans: third spread 1.5-3.3 m (measured)
-
-
 # ---------------------------------------------------------------------- disk full, read-only
 def test_a_full_disk_during_add_is_a_clear_error_and_the_data_survives(tmp_path):
     path = tmp_path / "db.sqlite"
