@@ -13,7 +13,7 @@ from _places_scenes import write_location
 from helios_lpr.cli import app
 from helios_lpr.io import load_scan, load_sequence
 from helios_lpr.places import PlaceDatabase, storage
-from helios_lpr.places.verify import PreparedCloud, VerifyConfig, prepare_cloud, register
+from helios_lpr.places.verify import PreparedCloud, prepare_cloud, register
 
 runner = CliRunner()
 DIM = 16
