@@ -12,12 +12,13 @@ buckets, so the attention can run as a handful of padded batched products. Plans
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
 from torch import Tensor
+
+from helios_lpr.model import sptr_arithmetic as sptr
 
 RPE_BINS = 24  # bins per window axis (quant in [0, 23])
 CUBIC_TABLE_ROWS = 2 * RPE_BINS - 1  # relative index quant_i - quant_j + 23 in [0, 46]
@@ -29,8 +30,10 @@ Bucketing = Literal["pow2", "global"]
 # authors_compat=True in CubicWindows / SphericalWindows reproduces what the authors' sptr op gives
 # a scan described alone (their evaluation runs batch 1): windows and RPE bins anchored at the
 # scan's own minimum per axis (sptr: the batch minimum, NETWORK.md bug 3), theta not wrapped
-# (360 deg stays 360, bug 4), spherical coordinates and window arithmetic in float32 as theirs.
-# Anchored per scan, it stays independent of the other scans of a batch.
+# (360 deg stays 360, bug 4), coordinates, windows and bins in their float32 arithmetic
+# (sptr_arithmetic, NETWORK.md 3.5). Anchored per scan, it stays independent of the other scans
+# of a batch.
+authors_spherical_coords = sptr.spherical_coords
 
 
 def spherical_coords(xyz: Tensor) -> Tensor:
@@ -45,17 +48,6 @@ def spherical_coords(xyz: Tensor) -> Tensor:
     theta = torch.where(theta >= 360.0, theta - 360.0, theta)  # remainder of -tiny rounds up to 360
     beta = torch.rad2deg(torch.atan2(torch.hypot(x, y), z))
     r = torch.linalg.vector_norm(p, dim=1)
-    return torch.stack([theta, beta, r], dim=1)
-
-
-def authors_spherical_coords(xyz: Tensor) -> Tensor:
-    """(N, 3) voxel coordinates -> (N, 3) float32 [theta_deg, beta_deg, r] as the authors' code
-    computes them: theta = (atan2(y, x) + pi) * 180 / pi in [0, 360], not wrapped (bug 4)."""
-    p = xyz.to(torch.float32)
-    x, y, z = p.unbind(1)
-    theta = (torch.atan2(y, x) + math.pi) * 180.0 / math.pi
-    beta = torch.atan2(torch.sqrt(x**2 + y**2), z) * 180.0 / math.pi
-    r = torch.sqrt(x**2 + y**2 + z**2)
     return torch.stack([theta, beta, r], dim=1)
 
 
@@ -258,7 +250,12 @@ class CubicWindows:
         return group_windows(key, coords, bucketing)
 
     def add_rpe(self, plan: WindowPlan) -> None:
-        quant = rpe_quant(self.positions(plan.coords), (self.size,) * 3)
+        positions = self.positions(plan.coords)
+        if self.authors_compat:  # float32 bins: offsets 0, 1, 2, 3 of 4 units -> 0, 5, 11, 17
+            window = torch.full((3,), self.size, dtype=torch.float32, device=positions.device)
+            quant = sptr.rpe_bins(positions.float(), window, sptr.cubic_quantum(window))
+        else:
+            quant = rpe_quant(positions, (self.size,) * 3)
         for bucket in plan.buckets:
             bucket.rpe = _flatten_rows(_separable_rpe(quant, bucket.tokens), CUBIC_TABLE_ROWS)
 
@@ -294,13 +291,19 @@ class SphericalWindows:
         """(N, 4) coords -> (N, 3) [theta, beta, r] relative to the window origin."""
         if not self.authors_compat:
             return spherical_coords(coords[:, 1:])
-        sph = authors_spherical_coords(coords[:, 1:])
+        sph = sptr.spherical_coords(coords[:, 1:])
         return sph - scan_minimum(sph, coords[:, 0])
+
+    @property
+    def size(self) -> tuple[float, float, float]:
+        return (self.theta_deg, self.beta_deg, self.r)
 
     def plan(self, coords: Tensor, bucketing: Bucketing) -> WindowPlan:
         sph = self.positions(coords)
-        size = (self.theta_deg, self.beta_deg, self.r)
-        indices = window_indices(sph, size, self.dtype)
+        if self.authors_compat:
+            indices = sptr.window_indices(sph, sptr.spherical_window(self.size, sph.device))
+        else:
+            indices = window_indices(sph, self.size, self.dtype)
         plan = group_windows(linear_window_key(coords[:, 0], indices), coords, bucketing)
         plan.positions = sph
         return plan
@@ -308,13 +311,23 @@ class SphericalWindows:
     def add_rpe(self, plan: WindowPlan) -> None:
         sph = plan.positions if plan.positions is not None else self.positions(plan.coords)
         # angles: bins inside the window; r: exponential bins of the pair's difference
-        quant = rpe_quant(sph[:, :2], (self.theta_deg, self.beta_deg), self.dtype)
-        r = sph[:, 2]
+        if self.authors_compat:
+            angles = self.size[:2]
+            window = sptr.spherical_window(angles, sph.device)
+            quant = sptr.rpe_bins(sph[:, :2], window, sptr.spherical_quantum(angles, sph.device))
+            r = sptr.spherical_coords(plan.coords[:, 1:])[:, 2]  # raw r, not shifted
+        else:
+            quant = rpe_quant(sph[:, :2], self.size[:2], self.dtype)
+            r = sph[:, 2]
         for bucket in plan.buckets:
             angular = _separable_rpe(quant, bucket.tokens)  # (W, S, S, 2)
             rt = r[bucket.tokens]  # (W, S)
             dr = rt.unsqueeze(2) - rt.unsqueeze(1)  # (W, S, S) query minus key
-            radial = radial_rpe_index(dr, self.radial_step)
+            if self.authors_compat:  # unclamped bins may reach row 47; rows clamped to the table
+                angular = angular.clamp(0, SPHERICAL_TABLE_ROWS - 1)
+                radial = sptr.radial_rows(dr, self.radial_step)
+            else:
+                radial = radial_rpe_index(dr, self.radial_step)
             rpe = torch.cat([angular, radial.unsqueeze(-1)], dim=-1)  # (W, S, S, 3)
             bucket.rpe = _flatten_rows(rpe, SPHERICAL_TABLE_ROWS)
 
