@@ -95,3 +95,62 @@ def test_evaluate_with_model_and_weights(town, weights_file, tmp_path):
     result = _run("evaluate", town, "--place", "Town", "--weights", weights_file,
                   "--method", "solid")  # fmt: skip
     assert result.exit_code == 2 and "exactly one of" in result.output
+
+
+@pytest.fixture(scope="module")
+def converted_file(tmp_path_factory):
+    """A converted authors'-layout helios-s checkpoint (embedded authors_compat: true)."""
+    from helios_lpr.model.convert import convert_checkpoint
+    from test_model_convert import authors_state
+
+    folder = tmp_path_factory.mktemp("converted")
+    torch.save(authors_state("helios-s", seed=3), folder / "HeLiOS-S.pth")
+    convert_checkpoint(folder / "HeLiOS-S.pth", "helios-s", folder / "converted.safetensors")
+    return folder / "converted.safetensors"
+
+
+def test_weights_file_builds_the_embedded_config_as_the_checkpoint_does(converted_file):
+    from helios_lpr.training.checkpoint import load_model
+
+    by_weights = build_model("helios-s", weights=converted_file)
+    assert by_weights.keep_zero_points  # authors_compat came from the embedded config
+    by_checkpoint = load_model(converted_file)
+    scans = [torch.from_numpy(np.random.default_rng(4).uniform(-0.3, 0.3, (500, 3)).astype(
+        np.float32))]
+    with torch.no_grad():
+        torch.testing.assert_close(by_weights.eval()(scans), by_checkpoint(scans), rtol=0, atol=0)
+
+
+def test_an_override_contradicting_the_embedded_config_is_refused(converted_file):
+    with pytest.raises(ValueError, match="was made with authors_compat=True"):
+        build_model("helios-s", weights=converted_file, authors_compat=False)
+    with pytest.raises(ValueError, match="is for model 'helios-s', not 'helios'"):
+        build_model("helios", weights=converted_file)
+
+
+def test_evaluate_with_weights_equals_evaluate_with_checkpoint_on_a_converted_file(
+    town, converted_file, tmp_path
+):
+    tables = []
+    for option in (["--model", "helios-s", "--weights", converted_file],
+                   ["--checkpoint", converted_file]):
+        out = tmp_path / f"{len(tables)}.json"
+        result = _run("evaluate", town, "--place", "Town", *option, "--json", out,
+                      "--pair", "Town01-Ouster:Town02-Aeva")  # fmt: skip
+        assert result.exit_code == 0, result.output
+        tables.append(json.loads(out.read_text())["pairs"])
+    assert tables[0] == tables[1]
+
+
+def test_describe_with_weights_equals_describe_with_the_checkpoint_on_a_converted_file(
+    town, converted_file, tmp_path
+):
+    files = sorted((town / "Town01-Ouster" / "LiDAR").glob("*.bin"))[:2]
+    outputs = []
+    for option in (["--model", "helios-s", "--weights", converted_file],
+                   ["--model", converted_file]):
+        out = tmp_path / f"{len(outputs)}.npz"
+        result = _run("describe", *files, *option, "--out", out, "--no-progress")
+        assert result.exit_code == 0, result.output
+        outputs.append(np.load(out)["descriptors"])
+    np.testing.assert_array_equal(outputs[0], outputs[1])

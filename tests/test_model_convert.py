@@ -442,3 +442,65 @@ def test_authors_compat_salad_pads_small_scans_as_the_authors_do(voxels):
     torch.testing.assert_close(got[0], expected, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(got[1], _authors_salad_alone(compat, large), atol=1e-5, rtol=1e-5)
     assert torch.allclose(default, expected, atol=1e-5) == (voxels > 8)
+
+
+# ------------------------------------------------------------------------------------------------
+# convert-weights refuses bad inputs with one line naming the file, exit 2, nothing written
+
+
+def _bad_pth(kind: str, path):
+    """Write an authors'-layout checkpoint spoiled in one way (or another kind of file)."""
+    state = authors_state("helios-s", seed=8)
+    weight = "backbone.blocks.0.0.conv1.kernel"
+    if kind == "text":
+        path.write_text("epoch 80\nthis is no checkpoint\n")
+        return
+    if kind == "safetensors":
+        from safetensors.torch import save_file
+
+        save_file({k: v.contiguous() for k, v in state.items()}, str(path))
+        return
+    if kind in ("nan", "inf", "huge"):
+        value = {"nan": float("nan"), "inf": float("inf"), "huge": 1e38}[kind]
+        state[weight] = state[weight].clone()
+        state[weight][3, 1, 2] = value
+    elif kind == "int64":
+        state[weight] = torch.ones(state[weight].shape, dtype=torch.int64)
+    elif kind == "complex":
+        state[weight] = state[weight].to(torch.complex64)
+    elif kind == "meta":
+        state[weight] = torch.empty(state[weight].shape, device="meta")
+    elif kind == "sparse":
+        state[weight] = state[weight].to_sparse()
+    torch.save(state, path)
+
+
+BAD_KINDS = ["nan", "inf", "huge", "int64", "complex", "text", "meta", "sparse", "safetensors"]
+
+
+@pytest.mark.parametrize("kind", BAD_KINDS)
+def test_convert_weights_refuses_a_bad_file_in_one_line_and_writes_nothing(tmp_path, kind):
+    from typer.testing import CliRunner
+
+    from helios_lpr.cli import app
+
+    source = tmp_path / f"bad-{kind}.pth"
+    _bad_pth(kind, source)
+    out = tmp_path / "w.safetensors"
+    result = CliRunner().invoke(app, ["convert-weights", str(source), "--model", "helios-s",
+                                      "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and str(source) in lines[0], result.output
+    assert "Traceback" not in result.output
+    assert not out.exists() and list(tmp_path.iterdir()) == [source]
+
+
+def test_float64_and_int32_tensors_of_the_right_kind_still_convert():
+    state = authors_state("helios-s", seed=9)
+    state["backbone.conv0.kernel"] = state["backbone.conv0.kernel"].double()
+    state["backbone.bn0.bn.num_batches_tracked"] = torch.tensor(7, dtype=torch.int32)
+    model, _ = build_target("helios-s")
+    converted, _ = convert_state_dict(state, model)
+    assert converted["backbone.stem.0.weight"].dtype == torch.float32
+    assert converted["backbone.stem.1.num_batches_tracked"].dtype == torch.int64

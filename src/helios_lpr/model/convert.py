@@ -30,6 +30,8 @@ from helios_lpr.model.sparse import SparseConv, SparseConvTranspose
 
 # Presets the authors released (weights/HeLiOS.pth, weights/HeLiOS-S.pth) -> our registry names.
 AUTHORS_MODELS = ("helios", "helios-s")
+# Largest magnitude a converted tensor may hold: export_weights stores float16.
+FLOAT16_MAX = float(torch.finfo(torch.float16).max)
 # Keys under which a checkpoint may nest its state dict.
 _NESTING_KEYS = ("state_dict", "model_state_dict", "model", "net", "weights")
 
@@ -153,17 +155,58 @@ def _listing(title: str, names: list[str], limit: int = 40) -> str:
     return f"{len(names)} {title}: {shown}"
 
 
+def _tensor_problem(value: torch.Tensor, target: torch.Tensor | None) -> str | None:
+    """Why a checkpoint tensor cannot be converted (None when it can)."""
+    if value.is_meta:
+        return "a meta tensor (no data)"
+    if value.layout != torch.strided:
+        return f"a {str(value.layout).removeprefix('torch.')} tensor, not a dense one"
+    if value.is_complex():
+        return f"dtype {str(value.dtype).removeprefix('torch.')}"
+    if target is not None and value.is_floating_point() != target.is_floating_point():
+        wanted = "floating point" if target.is_floating_point() else "integer"
+        return f"dtype {str(value.dtype).removeprefix('torch.')}, not {wanted}"
+    if not value.is_floating_point() or value.numel() == 0:
+        return None
+    finite = torch.isfinite(value)
+    if not bool(finite.all()):
+        return f"{int((~finite).sum())} NaN/inf values"
+    largest = float(value.abs().max())
+    if largest > FLOAT16_MAX:
+        return f"|value| up to {largest:.3g}, beyond float16's {FLOAT16_MAX:g} (export_weights)"
+    return None
+
+
+def check_tensors(
+    state: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tensor], source: str
+) -> None:
+    """Raise CheckpointMismatch (one line, naming ``source``) for meta or sparse tensors, complex
+    or wrong-kind dtypes (an int64 weight, a float step count) and non-finite or huge values.
+
+    ``targets``: the authors' tensor name -> our tensor it becomes (absent for dropped ones).
+    """
+    problems = [
+        f"{name} ({problem})"
+        for name in sorted(state)
+        if (problem := _tensor_problem(state[name], targets.get(name))) is not None
+    ]
+    if problems:
+        raise CheckpointMismatch(f"{source}: refusing to convert: {_listing('bad', problems, 5)}")
+
+
 def convert_state_dict(
     state: Mapping[str, torch.Tensor], model: nn.Module, source: str = "checkpoint"
 ) -> tuple[dict[str, torch.Tensor], ConversionReport]:
     """The authors' state dict -> our ``model``'s state dict (checked: loads with strict=True).
 
     Raises CheckpointMismatch listing, by name, the authors' tensors that are missing, those the
-    network has no place for (unexpected) and those whose shape does not fit (mis-shaped).
+    network has no place for (unexpected) and those whose shape does not fit (mis-shaped), and
+    (``check_tensors``) tensors whose kind, dtype or values cannot be converted.
     """
     ours = model.state_dict()
     sizes = _kernel_sizes(model)
     expected = {authors_name(key): key for key in ours}  # authors' name -> ours
+    check_tensors(state, {name: ours[key] for name, key in expected.items()}, source)
     has_token = any(key.startswith("aggregator.token_features.") for key in ours)
     report = ConversionReport(source)
     missing = sorted(name for name in expected if name not in state)
@@ -233,18 +276,46 @@ def extract_state_dict(obj: Any, source: str = "checkpoint") -> dict[str, torch.
     return state
 
 
-def load_authors_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
-    """torch.load(weights_only=True) of an authors' .pth -> its state dict (raises ValueError)."""
-    import pickle
+def _file_kind(path: Path) -> str:
+    """'zip' (torch >= 1.6), 'pickle' (legacy torch.save), 'safetensors' or 'other', by the
+    first bytes."""
+    with path.open("rb") as handle:
+        head = handle.read(16)
+    if head.startswith(b"PK\x03\x04"):
+        return "zip"
+    if head[:1] == b"\x80" and len(head) > 1 and 2 <= head[1] <= 5:
+        return "pickle"
+    # safetensors: an 8-byte little-endian header length, then the JSON header
+    if len(head) > 9 and head[8:9] == b"{" and int.from_bytes(head[:8], "little") < 1 << 32:
+        return "safetensors"
+    return "other"
 
+
+def load_authors_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
+    """torch.load(weights_only=True) of an authors' .pth -> its state dict.
+
+    Raises ValueError with one line naming the file for a missing file, a safetensors file (a
+    converted checkpoint renamed .pth, say), a file that is no torch checkpoint (text) and
+    anything torch.load refuses.
+    """
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"checkpoint {path} does not exist")
+    kind = _file_kind(path)
+    if kind == "safetensors":
+        raise ValueError(
+            f"checkpoint {path} is a safetensors file, not a torch .pth (a helios-lpr "
+            "checkpoint is loaded with --checkpoint, not converted)"
+        )
+    if kind == "other":
+        raise ValueError(f"checkpoint {path} is not a torch checkpoint (neither zip nor pickle)")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as exc:
+    except Exception as exc:  # noqa: BLE001 - torch.load raises many kinds; all mean unreadable
+        first = next((line.strip() for line in str(exc).splitlines() if line.strip()), "")
         raise ValueError(
-            f"checkpoint {path} cannot be read with torch.load(weights_only=True): {exc}"
+            f"checkpoint {path} cannot be read with torch.load(weights_only=True): "
+            f"{type(exc).__name__}: {first}"
         ) from exc
     return extract_state_dict(obj, f"checkpoint {path}")
 

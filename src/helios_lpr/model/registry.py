@@ -60,7 +60,9 @@ def build_model(name: str, weights: str | Path | None = None, **overrides: Any) 
 
     ``weights``: None (random initialisation), ``"simhelipr"`` (the weights shipped in
     ``helios_lpr/weights/<name>-simhelipr.safetensors``) or a safetensors file (fp32 or fp16, see
-    ``helios_lpr.model.weights``); weights that do not fit raise ValueError naming the file.
+    ``helios_lpr.model.weights``); weights that do not fit raise ValueError naming the file. A
+    file's embedded config overrides (e.g. ``authors_compat`` of a converted checkpoint) are
+    applied, as ``load_model`` applies them; a contradicting override raises ValueError.
 
     Example: ``build_model("helios", m=32, l=64, e=0)`` is the (32, 64, 0) ablation (2048-d).
     """
@@ -72,6 +74,10 @@ def build_model(name: str, weights: str | Path | None = None, **overrides: Any) 
                 if full in overrides:
                     raise ValueError(f"give either {short!r} or {full!r}, not both")
                 overrides[full] = overrides.pop(short)
+    if weights is not None:  # the file's embedded overrides (authors_compat, ...) build it
+        from helios_lpr.model.weights import weights_overrides
+
+        overrides = weights_overrides(name, weights, overrides)
     try:
         model = MODELS[name](**overrides)
     except TypeError as exc:  # unknown keyword: name the model in the message

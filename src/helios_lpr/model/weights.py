@@ -3,14 +3,18 @@
 A weights file holds the model's state_dict tensors (fp32 or fp16; names as in ``state_dict()``,
 or with the ``model.`` prefix of a training checkpoint, whose ``optim.*`` tensors are ignored) and,
 when written by ``helios_lpr.training.export.export_weights``, metadata ``format``, ``model`` (the
-registry name) and ``config``. ``weights="simhelipr"`` means the file shipped in the package,
+registry name) and ``config``. An embedded config's model overrides (a converted checkpoint's
+``authors_compat``) are honoured as ``load_model`` honours them (``weights_overrides``).
+``weights="simhelipr"`` means the file shipped in the package,
 ``helios_lpr/weights/<model>-simhelipr.safetensors``.
 """
 
 from __future__ import annotations
 
+import json
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -57,6 +61,51 @@ def read_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, s
     return tensors, metadata
 
 
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The metadata of a safetensors file (no tensors read); ValueError naming the file."""
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(path), "pt") as handle:
+            return dict(handle.metadata() or {})
+    except (SafetensorError, OSError) as exc:
+        raise ValueError(f"weights file {path} is not a readable safetensors file: {exc}") from exc
+
+
+def embedded_model(path: str | Path, metadata: dict[str, str]) -> tuple[str | None, dict[str, Any]]:
+    """(model name, build_model overrides) that a weights file or checkpoint records in its
+    embedded config (None, {} when it has none)."""
+    if "config" not in metadata:
+        return metadata.get("model"), {}
+    try:
+        model = json.loads(metadata["config"])["model"]
+        return model["name"], dict(model.get("overrides") or {})
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"weights file {path}: unreadable embedded config ({exc})") from exc
+
+
+def weights_overrides(
+    model_name: str, weights: str | Path, overrides: dict[str, Any]
+) -> dict[str, Any]:
+    """The build_model overrides for ``weights``: the file's embedded ones (a converted
+    checkpoint's ``authors_compat``, say) plus the caller's, as ``--checkpoint`` builds the model.
+
+    Raises ValueError naming the file when it is for another model or a caller's override
+    contradicts an embedded one.
+    """
+    path = resolve_weights(model_name, weights)
+    named, embedded = embedded_model(path, read_metadata(path))
+    if named is not None and named != model_name:
+        raise ValueError(f"weights file {path} is for model {named!r}, not {model_name!r}")
+    for key, value in overrides.items():
+        if key in embedded and json.loads(json.dumps(value)) != embedded[key]:
+            raise ValueError(
+                f"weights file {path} was made with {key}={embedded[key]!r}; the override "
+                f"{key}={value!r} contradicts it"
+            )
+    return {**embedded, **overrides}
+
+
 def _mismatch_message(
     path: Path, model_name: str, expected: dict[str, torch.Tensor], given: dict[str, torch.Tensor]
 ) -> str | None:
@@ -95,7 +144,7 @@ def load_weights(model: nn.Module, model_name: str, weights: str | Path) -> Path
     """
     path = resolve_weights(model_name, weights)
     tensors, metadata = read_weights(path)
-    named = metadata.get("model")
+    named, _ = embedded_model(path, metadata)
     if named is not None and named != model_name:
         raise ValueError(f"weights file {path} is for model {named!r}, not {model_name!r}")
     expected = model.state_dict()
