@@ -162,7 +162,7 @@ class _MeanModel:
 
 
 def test_evaluate_checkpoint_path_uses_load_model_and_describe(dataset, tmp_path, monkeypatch):
-    import helios_lpr.training.checkpoint as checkpoint
+    import helios_lpr.model.checkpoint as checkpoint
 
     root, *_ = dataset
     run = tmp_path / "run"
@@ -184,7 +184,7 @@ def test_evaluate_checkpoint_path_uses_load_model_and_describe(dataset, tmp_path
 def test_evaluate_cache_resumes_a_stopped_run_and_refuses_another_checkpoint(
     dataset, tmp_path, monkeypatch
 ):
-    import helios_lpr.training.checkpoint as checkpoint
+    import helios_lpr.model.checkpoint as checkpoint
 
     root, *_ = dataset
     run, cache = tmp_path / "run", tmp_path / "cache"

@@ -504,3 +504,39 @@ def test_float64_and_int32_tensors_of_the_right_kind_still_convert():
     converted, _ = convert_state_dict(state, model)
     assert converted["backbone.stem.0.weight"].dtype == torch.float32
     assert converted["backbone.stem.1.num_batches_tracked"].dtype == torch.int64
+
+
+def test_converting_loading_and_serving_never_import_the_training_package(tmp_path):
+    import subprocess
+    import sys
+
+    source = tmp_path / "HeLiOS-S.pth"
+    torch.save(authors_state("helios-s", seed=10), source)
+    script = f"""
+import sys
+from helios_lpr.model.convert import convert_checkpoint
+from helios_lpr.model.checkpoint import load_model, export_weights
+from helios_lpr.model import build_model
+from helios_lpr.places.methods import load_method
+out = {str(tmp_path / "c.safetensors")!r}
+convert_checkpoint({str(source)!r}, "helios-s", out)
+load_model(out)
+build_model("helios-s", weights=export_weights(out, {str(tmp_path / "w.safetensors")!r}))
+load_method("helios-s", out)
+print(sorted(m for m in sys.modules if m.startswith("helios_lpr.training")))
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
+
+
+def test_old_checkpoint_import_paths_still_work():
+    from helios_lpr.model import checkpoint
+    from helios_lpr.training import checkpoint as old
+    from helios_lpr.training import export as old_export
+
+    assert old.load_model is checkpoint.load_model
+    assert old.save_checkpoint is checkpoint.save_checkpoint
+    assert old_export.export_weights is checkpoint.export_weights
+    assert callable(old.restore_training)

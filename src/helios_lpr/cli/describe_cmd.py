@@ -24,7 +24,7 @@ def _load_model(spec: str, device, weights: str | None = None):
             if not found:
                 raise ValueError(f"{path}: no best.safetensors or last.safetensors in this folder")
             path = found[0]
-        from helios_lpr.training.checkpoint import load_model
+        from helios_lpr.model.checkpoint import load_model
 
         return load_model(path, device=device), str(path), False
     from helios_lpr.model import build_model, list_models
@@ -68,7 +68,7 @@ def describe_cmd(
         None,
         "--weights",
         help="With a model name: simhelipr (the weights shipped in the package) or a .safetensors "
-        "weights file (helios_lpr.training.export.export_weights).",
+        "weights file (helios_lpr.model.checkpoint.export_weights).",
     ),
     amp: str = typer.Option(
         "auto",

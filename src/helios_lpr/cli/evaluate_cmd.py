@@ -65,8 +65,7 @@ def _describer(
         m = METHODS[method]
         return handcrafted_describer(m), method_retriever(m), method
     from helios_lpr.devices import apply_conv_backend
-    from helios_lpr.training.checkpoint import load_model
-    from helios_lpr.training.export import checkpoint_in
+    from helios_lpr.model.checkpoint import checkpoint_in, load_model
 
     file = checkpoint_in(checkpoint)
     # A run folder names the method (runs/demo/runs/helios-s); its files are all called best/last.
@@ -105,7 +104,7 @@ def _cache_source(method: str | None, checkpoint: Path | None) -> str:
 
     if method is not None:
         return f"method {method}"
-    from helios_lpr.training.export import checkpoint_in
+    from helios_lpr.model.checkpoint import checkpoint_in
 
     return f"checkpoint sha256:{file_sha256(checkpoint_in(checkpoint))}"
 

@@ -351,11 +351,11 @@ def convert_checkpoint(
     keep_token: bool = False,
 ) -> ConversionReport:
     """Read an authors' checkpoint, convert it onto ``build_model(name)``, write a helios-lpr
-    checkpoint (safetensors + embedded config, ``training.checkpoint.load_model`` reads it)."""
+    checkpoint (safetensors + embedded config, ``model.checkpoint.load_model`` reads it)."""
     import hashlib
 
     from helios_lpr.config import HeliosConfig, ModelConfig
-    from helios_lpr.training.checkpoint import save_checkpoint
+    from helios_lpr.model.checkpoint import save_checkpoint
 
     path = Path(path)
     state = load_authors_checkpoint(path)

@@ -2,7 +2,7 @@
 
 A weights file holds the model's state_dict tensors (fp32 or fp16; names as in ``state_dict()``,
 or with the ``model.`` prefix of a training checkpoint, whose ``optim.*`` tensors are ignored) and,
-when written by ``helios_lpr.training.export.export_weights``, metadata ``format``, ``model`` (the
+when written by ``helios_lpr.model.checkpoint.export_weights``, metadata ``format``, ``model`` (the
 registry name) and ``config``. An embedded config's model overrides (a converted checkpoint's
 ``authors_compat``) are honoured as ``load_model`` honours them (``weights_overrides``).
 ``weights="simhelipr"`` means the file shipped in the package,
@@ -36,7 +36,7 @@ def resolve_weights(model_name: str, weights: str | Path) -> Path:
         if not path.is_file():
             raise ValueError(
                 f"no {weights!s} weights are shipped for {model_name!r} yet: expected {path} "
-                "(train one and export it with helios_lpr.training.export.export_weights)"
+                "(train one and export it with helios_lpr.model.checkpoint.export_weights)"
             )
         return path
     path = Path(weights)

@@ -92,7 +92,7 @@ def _model(name: str, weights: str | Path | None) -> tuple[Any, str]:
 
 def _checkpoint_file(weights: str | Path) -> Path | None:
     """A file, or a run folder's best (else last) checkpoint; None for a name like simhelipr."""
-    from helios_lpr.training.export import checkpoint_in
+    from helios_lpr.model.checkpoint import checkpoint_in
 
     path = Path(weights)
     return checkpoint_in(path) if path.is_dir() or path.is_file() else None
@@ -100,7 +100,7 @@ def _checkpoint_file(weights: str | Path) -> Path | None:
 
 def _is_training_checkpoint(path: Path) -> bool:
     """True for a `helios train` checkpoint (safetensors with the embedded config)."""
-    from helios_lpr.training.checkpoint import FORMAT
+    from helios_lpr.model.checkpoint import FORMAT
 
     try:
         from safetensors import safe_open
@@ -112,7 +112,7 @@ def _is_training_checkpoint(path: Path) -> bool:
 
 
 def _from_checkpoint(name: str, path: Path) -> Any:
-    from helios_lpr.training.checkpoint import load_model, read_checkpoint
+    from helios_lpr.model.checkpoint import load_model, read_checkpoint
 
     _, config, _ = read_checkpoint(path)
     if config.model.name != name:
