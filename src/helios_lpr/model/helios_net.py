@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
@@ -10,6 +10,9 @@ from torch import nn
 from helios_lpr.model.backbone import MinkFPN
 from helios_lpr.model.quantize import QUANTIZATION_STEP, quantize
 from helios_lpr.model.sparse import KernelMapStore
+
+if TYPE_CHECKING:  # pragma: no cover
+    from helios_lpr.model.maps import Maps
 
 
 class HeliosNet(nn.Module):
@@ -38,6 +41,27 @@ class HeliosNet(nn.Module):
         # Set by training.multistage while a step re-forwards its chunks (not part of the state).
         self.kernel_maps: KernelMapStore | None = None
 
+    def build_maps(self, points: list[torch.Tensor]) -> Maps:
+        """All data-dependent work of a forward (voxels, kernel and down/up maps, window plans);
+        ``describe_maps`` then computes features only (helios_lpr.model.maps)."""
+        from helios_lpr.model.maps import build_maps
+
+        return build_maps(self, points)
+
+    def describe_maps(self, maps: Maps) -> torch.Tensor:
+        """(B, descriptor_dim) descriptors from ``build_maps``' result; equal to ``forward``."""
+        from helios_lpr.model.maps import describe_maps
+
+        return self._checked(describe_maps(self, maps), maps.batch_size)
+
+    def _checked(self, descriptors: torch.Tensor, batch_size: int) -> torch.Tensor:
+        if descriptors.shape != (batch_size, self.descriptor_dim):
+            raise RuntimeError(
+                f"aggregator returned shape {tuple(descriptors.shape)}, expected "
+                f"({batch_size}, {self.descriptor_dim})"
+            )
+        return descriptors
+
     def forward(self, points: list[torch.Tensor]) -> torch.Tensor:
         device = next(self.parameters()).device
         voxels = quantize(
@@ -47,12 +71,7 @@ class HeliosNet(nn.Module):
             voxels = self.kernel_maps.attach(voxels)
         features = self.backbone(voxels)  # (N4, 256) at stride 4
         descriptors = self.aggregator(features.feats, features.batch_index, features.batch_size)
-        if descriptors.shape != (len(points), self.descriptor_dim):
-            raise RuntimeError(
-                f"aggregator returned shape {tuple(descriptors.shape)}, expected "
-                f"({len(points)}, {self.descriptor_dim})"
-            )
-        return descriptors
+        return self._checked(descriptors, len(points))
 
 
 def build_salad(

@@ -245,6 +245,20 @@ def up_map(coarse: SparseTensor, fine: SparseTensor) -> torch.Tensor:
     return nbr
 
 
+def cached_up_map(
+    coarse: SparseTensor, fine: SparseTensor, with_pairs: bool
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, list[int]] | None]:
+    """``up_map(coarse, fine)`` and (``with_pairs``) its offset-sorted pairs, kept in fine's
+    cache while the coarse voxels are the same coordinate tensor."""
+    entry = fine.cache.get("up")
+    if entry is None or entry[0] is not coarse.coords:
+        entry = [coarse.coords, up_map(coarse, fine), None]
+        fine.cache["up"] = entry
+    if with_pairs and entry[2] is None:
+        entry[2] = _pairs(entry[1], coarse.coords.shape[0])
+    return entry[1], entry[2] if with_pairs else None
+
+
 def _parents_in(coarse: SparseTensor, fine: SparseTensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(parent row in coarse, offset index) of every fine voxel."""
     if coarse.stride != 2 * fine.stride:
@@ -619,10 +633,7 @@ class SparseConvTranspose(nn.Module):
             raise ValueError(
                 f"expected {self.in_channels} input channels, got {coarse.feats.shape[1]}"
             )
-        nbr = up_map(coarse, fine)
-        pairs = (
-            _pairs(nbr, coarse.coords.shape[0]) if self.algorithm in ("auto", "grouped") else None
-        )
+        nbr, pairs = cached_up_map(coarse, fine, self.algorithm in ("auto", "grouped"))
         feats = apply_kernel_map(coarse.feats, self.weight, nbr, self.algorithm, pairs=pairs)
         return SparseTensor(fine.coords, feats, fine.stride, fine.batch_size, fine.cache)
 
