@@ -11,6 +11,7 @@ ratio naive / auto, and fp32 against bf16 autocast (forced on, whatever the CPU:
     python benchmarks/inference.py --threads 1 --repeats 10 --models helios-s
     python benchmarks/inference.py --device cuda       # on a GPU machine
     python benchmarks/inference.py --models helios-s --skip-naive --amp   # fp32 vs bf16
+    python benchmarks/inference.py --skip-naive --maps   # build_maps apart from describe_maps
 """
 
 from __future__ import annotations
@@ -171,6 +172,31 @@ def time_amp(model, scans, repeats: int, sync, clock=time.perf_counter) -> dict[
     return {**{p: statistics.median(t) for p, t in times.items()}, "cosine_min": min(cosines)}
 
 
+def time_maps(model, scans, repeats: int, sync, clock=time.perf_counter) -> dict[str, float]:
+    """Median ms per scan of build_maps (all data-dependent work), describe_maps (features only)
+    and the whole forward, interleaved scan by scan."""
+    times: dict[str, list[float]] = {"maps": [], "compute": [], "forward": []}
+    with torch.inference_mode():
+        for s in scans:  # warm-up
+            model.describe_maps(model.build_maps([s]))
+        for _ in range(repeats):
+            for s in scans:
+                sync()
+                start = clock()
+                maps = model.build_maps([s])
+                sync()
+                middle = clock()
+                model.describe_maps(maps)
+                sync()
+                end = clock()
+                model([s])
+                sync()
+                times["maps"].append(1000 * (middle - start))
+                times["compute"].append(1000 * (end - middle))
+                times["forward"].append(1000 * (clock() - end))
+    return {k: statistics.median(t) for k, t in times.items()}
+
+
 def stage_shares(model, scans, sync, clock=time.perf_counter) -> dict[str, float]:
     from helios_lpr.model.aggregation import SALAD
     from helios_lpr.model.attention import LocalSphericalAttention
@@ -201,6 +227,9 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--skip-naive", action="store_true", help="only the fast algorithms")
     parser.add_argument("--amp", action="store_true", help="also time bf16 autocast against fp32")
+    parser.add_argument(
+        "--maps", action="store_true", help="also time build_maps apart from describe_maps"
+    )
     parser.add_argument(
         "--clock",
         choices=["wall", "cpu"],
@@ -243,6 +272,13 @@ def main() -> None:
             med = row["naive"][0] / row["auto"][0]
             low = row["naive"][1] / row["auto"][1]
             print(f"{'':9s} ratio naive / auto: {med:.2f}x median, {low:.2f}x min")
+        if args.maps:
+            t = time_maps(model, scans, args.repeats, sync, clock)
+            print(
+                f"{'':9s} build_maps {t['maps']:.1f} ms + describe_maps {t['compute']:.1f} ms "
+                f"(map builder {100 * t['maps'] / (t['maps'] + t['compute']):.0f} %); "
+                f"forward {t['forward']:.1f} ms"
+            )
         if args.amp:
             from helios_lpr.model.precision import amp_enabled
 
