@@ -264,8 +264,10 @@ def _parents_in(coarse: SparseTensor, fine: SparseTensor) -> tuple[torch.Tensor,
     if coarse.stride != 2 * fine.stride:
         raise ValueError(f"transposed conv needs stride {2 * fine.stride}, got {coarse.stride}")
     dmap = down_map(fine)
-    if dmap.parent_coords.shape != coarse.coords.shape or not torch.equal(
-        dmap.parent_coords, coarse.coords
+    same = dmap.parent_coords is coarse.coords  # the usual case: coarse came from fine's down map
+    if not same and (
+        dmap.parent_coords.shape != coarse.coords.shape
+        or not torch.equal(dmap.parent_coords, coarse.coords)
     ):
         # The coarse tensor was not made from `fine` by a down conv: look the parents up by key.
         parent_rows = _lookup(coarse, coords_to_keys(dmap.parent_coords))

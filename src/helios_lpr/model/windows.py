@@ -159,16 +159,20 @@ class WindowPlan:
 
 
 def group_windows(key: Tensor, coords: Tensor, bucketing: Bucketing = "pow2") -> WindowPlan:
-    """(N,) window keys -> WindowPlan: unique/inverse, stable sort, bucket by capacity.
+    """(N,) window keys -> WindowPlan: one stable sort by key, bucket by capacity.
 
     "pow2": capacity = next power of two >= window size; "global": every window padded to the
     largest one (the reference the benchmark compares against).
     """
     n = key.shape[0]
     device = key.device
-    _, inverse, counts = torch.unique(key, sorted=True, return_inverse=True, return_counts=True)
-    order = torch.argsort(inverse, stable=True)  # tokens grouped by window, row order kept inside
-    window_of_sorted = inverse[order]
+    # one stable sort: tokens grouped by window (ascending key), row order kept inside a window
+    order = torch.argsort(key, stable=True)
+    sorted_key = key[order]
+    first = torch.ones(n, dtype=torch.bool, device=device)
+    first[1:] = sorted_key[1:] != sorted_key[:-1]
+    window_of_sorted = torch.cumsum(first, 0) - 1  # window id of each sorted token
+    counts = torch.bincount(window_of_sorted, minlength=1 if n else 0)
     start = torch.cumsum(counts, 0) - counts
     slot = torch.arange(n, device=device) - start[window_of_sorted]  # position inside the window
     if bucketing == "pow2":
@@ -366,9 +370,11 @@ def expanded_angles(
 def _compact_rpe(plan: WindowPlan) -> None:
     """Renumber the buckets' flat RPE rows to the U rows that occur (few at coarse strides: the
     cubic branch at stride 2 uses 9 of 141), so the attention projects onto U rows, not 3 L."""
-    used = torch.unique(torch.cat([b.rpe.reshape(-1) for b in plan.buckets]))  # (U,) sorted
-    compact = torch.full((3 * plan.table_rows,), -1, dtype=torch.int64, device=used.device)
-    compact[used] = torch.arange(used.shape[0], device=used.device)
+    rows = torch.cat([b.rpe.reshape(-1) for b in plan.buckets])
+    present = torch.zeros(3 * plan.table_rows, dtype=torch.bool, device=rows.device)
+    present[rows] = True  # a presence mask instead of a sort: the rows come out sorted
+    used = present.nonzero().squeeze(1)  # (U,)
+    compact = torch.cumsum(present, 0) - 1  # row -> its rank among the used rows
     for bucket in plan.buckets:
         bucket.rpe = compact[bucket.rpe]
     plan.rpe_rows = used
