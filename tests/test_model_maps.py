@@ -82,3 +82,23 @@ def test_default_descriptors_are_unchanged_from_before_the_maps_split(name):
         for got in (model(_scans()), model.describe_maps(model.build_maps(_scans()))):
             cosine = torch.nn.functional.cosine_similarity(got, expected)
             assert float(cosine.min()) >= 1 - 1e-6, cosine
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides"), [("helios", {}), ("helios-s", {"authors_compat": True})]
+)
+def test_describe_maps_makes_no_tensor_to_python_conversion(monkeypatch, name, overrides):
+    model, scans = _model(name, **overrides), _scans()
+    maps = model.build_maps(scans)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a tensor was converted to a Python value inside describe_maps")
+
+    for method in ("item", "tolist", "__int__", "__bool__", "__float__", "__index__"):
+        monkeypatch.setattr(torch.Tensor, method, refuse)
+    monkeypatch.setattr(torch, "equal", refuse)
+    with torch.no_grad():
+        got = model.describe_maps(maps)
+    monkeypatch.undo()
+    with torch.no_grad():
+        torch.testing.assert_close(got, model(scans), rtol=0, atol=0)

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from helios_lpr.model.segment import pad_by_batch, require_nonempty, segment_counts, segment_mean
+from helios_lpr.model.segment import Segments, pad_by_batch, segment_mean, segments_of
 
 
 def _fp32_island(device: torch.device):
@@ -38,11 +38,13 @@ class GeM(nn.Module):
     def output_dim(self) -> int:
         return self.channels
 
-    def forward(self, feats: Tensor, batch: Tensor, batch_size: int) -> Tensor:
+    def forward(
+        self, feats: Tensor, batch: Tensor, batch_size: int, segments: Segments | None = None
+    ) -> Tensor:
         with _fp32_island(feats.device):
             p = self.p.float()
             powered = feats.float().clamp(min=self.eps).pow(p)  # (N, C); the clamp acts as a ReLU
-            return segment_mean(powered, batch, batch_size).pow(1.0 / p)  # (B, C)
+            return segment_mean(powered, batch, batch_size, segments).pow(1.0 / p)  # (B, C)
 
 
 def log_sinkhorn(
@@ -142,18 +144,21 @@ class SALAD(nn.Module):
         return self.token_dim + self.clusters * self.cluster_dim
 
     def assignment(
-        self, feats: Tensor, batch: Tensor, batch_size: int
+        self, feats: Tensor, batch: Tensor, batch_size: int, segments: Segments | None = None
     ) -> tuple[Tensor, Tensor, Tensor]:
         """-> (P (B, m, N_max) transport plan without the dustbin, F (B, N_max, l) padded with
-        zeros, (B, N_max) mask of real columns)."""
-        counts = segment_counts(batch, batch_size)
-        require_nonempty(counts, "SALAD")
+        zeros, (B, N_max) mask of real columns). ``segments``: ``segments_of(batch, batch_size)``
+        computed beforehand (``build_maps``)."""
+        segments = segments_of(batch, batch_size) if segments is None else segments
+        if segments.empty:
+            raise ValueError(f"SALAD: scan(s) {segments.empty} of the batch have no voxels")
+        counts = segments.counts
         local = self.cluster_features(feats)  # (N, l), real voxels only
         scores = self.score(feats)  # (N, m)
         with _fp32_island(feats.device):
             # one padding for both heads; zeros keep the padded scores finite
             both = torch.cat([local.float(), scores.float()], dim=1)  # (N, l + m)
-            padded, mask = pad_by_batch(both, batch, batch_size, 0.0)  # (B, N_max, l + m)
+            padded, mask = pad_by_batch(both, batch, batch_size, 0.0, segments)  # (B, N_max, l+m)
             if self.authors_compat:  # at least m columns per scan, the extra ones zero
                 short = self.clusters - padded.shape[1]
                 if short > 0:
@@ -170,11 +175,14 @@ class SALAD(nn.Module):
             plan = log_p[:, :-1].exp()  # (B, m, N_max), exactly 0 on padded columns
         return plan, local_pad, mask
 
-    def forward(self, feats: Tensor, batch: Tensor, batch_size: int) -> Tensor:
-        plan, local_pad, _ = self.assignment(feats, batch, batch_size)
+    def forward(
+        self, feats: Tensor, batch: Tensor, batch_size: int, segments: Segments | None = None
+    ) -> Tensor:
+        segments = segments_of(batch, batch_size) if segments is None else segments
+        plan, local_pad, _ = self.assignment(feats, batch, batch_size, segments)
         token = None
         if self.token_features is not None:
-            token = self.token_features(self.gem(feats, batch, batch_size))  # (B, e)
+            token = self.token_features(self.gem(feats, batch, batch_size, segments))  # (B, e)
         with _fp32_island(feats.device):
             # V[j, k] = sum_n F[j, n] P[k, n]: (B, l, m)
             v = torch.einsum("bnl,bmn->blm", local_pad, plan)

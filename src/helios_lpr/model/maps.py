@@ -18,6 +18,7 @@ from torch import nn
 
 from helios_lpr.model.backbone import MinkFPN, ResidualBlock, SparseAttention
 from helios_lpr.model.quantize import quantize
+from helios_lpr.model.segment import Segments, segments_of
 from helios_lpr.model.sparse import (
     SparseConv,
     SparseConvTranspose,
@@ -33,10 +34,12 @@ class Maps:
     """Stride-1 voxels of a batch of clouds whose cache holds every map the backbone uses.
 
     voxels: (N, 4) coords and the (N, 1) constant input feature; ``voxels.cache`` nests the
-    coarser levels' caches (``parent_cache``).
+    coarser levels' caches (``parent_cache``). segments: how the output level's voxels pad per scan
+    (SALAD, GeM), so ``describe_maps`` makes no tensor-to-Python conversion.
     """
 
     voxels: SparseTensor
+    segments: Segments | None = None  # the output level's per-scan padding (the aggregator's)
 
     @property
     def batch_size(self) -> int:
@@ -78,8 +81,9 @@ def _sequence(modules: nn.Module, x: SparseTensor) -> SparseTensor:
     return x
 
 
-def build_backbone_maps(backbone: MinkFPN, voxels: SparseTensor) -> None:
-    """Fill ``voxels.cache`` (and its coarser levels) with every map ``backbone`` uses."""
+def build_backbone_maps(backbone: MinkFPN, voxels: SparseTensor) -> SparseTensor:
+    """Fill ``voxels.cache`` (and its coarser levels) with every map ``backbone`` uses -> the
+    output level's voxels (features empty)."""
     x = _sequence(backbone.stem, voxels)
     levels = []
     for down, block in zip(backbone.down, backbone.blocks, strict=True):
@@ -91,6 +95,7 @@ def build_backbone_maps(backbone: MinkFPN, voxels: SparseTensor) -> None:
             cached_up_map(x, finer, up.algorithm in ("auto", "grouped"))
         _sequence(lateral, finer)
         x = finer
+    return x
 
 
 def build_maps(model: nn.Module, points: list[torch.Tensor]) -> Maps:
@@ -99,12 +104,14 @@ def build_maps(model: nn.Module, points: list[torch.Tensor]) -> Maps:
     voxels = quantize(
         points, model.quantization_step, device=device, keep_zero_points=model.keep_zero_points
     )
-    build_backbone_maps(model.backbone, voxels)
-    return Maps(voxels)
+    out = build_backbone_maps(model.backbone, voxels)
+    return Maps(voxels, segments_of(out.coords[:, 0], out.batch_size))
 
 
 def describe_maps(model: nn.Module, maps: Maps) -> torch.Tensor:
     """(B, descriptor_dim) descriptors of the clouds ``maps`` was built from (the backbone finds
     every map in the cache; only features are computed)."""
     features = model.backbone(maps.voxels)  # (N4, 256) at stride 4
-    return model.aggregator(features.feats, features.batch_index, features.batch_size)
+    return model.aggregator(
+        features.feats, features.batch_index, features.batch_size, segments=maps.segments
+    )

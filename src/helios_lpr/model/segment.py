@@ -6,6 +6,8 @@ atomics-based `index_add`, so reruns are bit-identical on every device.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 
@@ -27,13 +29,30 @@ def require_nonempty(counts: Tensor, what: str) -> None:
         raise ValueError(f"{what}: scan(s) {empty.tolist()} of the batch have no voxels")
 
 
-def pad_by_batch(
-    values: Tensor, batch: Tensor, batch_size: int, fill: float = 0.0
-) -> tuple[Tensor, Tensor]:
-    """(N, ...) rows -> ((B, N_max, ...) padded with ``fill``, (B, N_max) bool mask of real rows).
+@dataclass
+class Segments:
+    """How (N, ...) rows of a batch pad into (B, N_max, ...): computed once per voxel set
+    (``segments_of``), so the padding itself makes no tensor-to-Python conversion.
 
-    Rows keep their relative order inside each scan; the batch index need not be sorted.
+    counts: (B,) rows per scan; order: (N,) rows grouped by scan (stable); flat_index: (N,) slot of
+    each grouped row in the flattened (B N_max) padding; mask: (B, N_max) bool, True on real rows;
+    n_max: the largest count; empty: scans without rows.
     """
+
+    counts: Tensor
+    order: Tensor
+    flat_index: Tensor
+    mask: Tensor
+    n_max: int
+    empty: list[int]
+
+    @property
+    def batch_size(self) -> int:
+        return self.counts.shape[0]
+
+
+def segments_of(batch: Tensor, batch_size: int) -> Segments:
+    """(N,) batch index -> its Segments (batch indices validated)."""
     counts = segment_counts(batch, batch_size)
     n_max = int(counts.max()) if batch_size else 0
     order = torch.argsort(batch, stable=True)
@@ -41,25 +60,51 @@ def pad_by_batch(
     sorted_batch = batch[order]
     slot = torch.arange(batch.shape[0], device=batch.device) - start[sorted_batch]
     flat_index = sorted_batch * n_max + slot  # (N,) row in the flattened padded tensor
-    padded = values.new_full((batch_size * n_max, *values.shape[1:]), fill)
-    padded = padded.index_put((flat_index,), values[order])  # unique indices: no accumulation
-    mask = torch.zeros(batch_size * n_max, dtype=torch.bool, device=values.device)
+    mask = torch.zeros(batch_size * n_max, dtype=torch.bool, device=batch.device)
     mask[flat_index] = True
-    return padded.reshape(batch_size, n_max, *values.shape[1:]), mask.reshape(batch_size, n_max)
+    empty = torch.nonzero(counts == 0).squeeze(1).tolist()
+    return Segments(counts, order, flat_index, mask.reshape(batch_size, n_max), n_max, empty)
 
 
-def segment_sum(values: Tensor, batch: Tensor, batch_size: int) -> Tensor:
+def pad_by_batch(
+    values: Tensor,
+    batch: Tensor,
+    batch_size: int,
+    fill: float = 0.0,
+    segments: Segments | None = None,
+) -> tuple[Tensor, Tensor]:
+    """(N, ...) rows -> ((B, N_max, ...) padded with ``fill``, (B, N_max) bool mask of real rows).
+
+    Rows keep their relative order inside each scan; the batch index need not be sorted.
+    ``segments``: ``segments_of(batch, batch_size)`` computed beforehand (then reused as given).
+    """
+    seg = segments_of(batch, batch_size) if segments is None else segments
+    n_max = seg.n_max
+    padded = values.new_full((seg.batch_size * n_max, *values.shape[1:]), fill)
+    padded = padded.index_put((seg.flat_index,), values[seg.order])  # unique: no accumulation
+    return padded.reshape(seg.batch_size, n_max, *values.shape[1:]), seg.mask
+
+
+def segment_sum(
+    values: Tensor, batch: Tensor, batch_size: int, segments: Segments | None = None
+) -> Tensor:
     """(N, C) -> (B, C) per-scan sums (0 for a scan without rows)."""
-    padded, _ = pad_by_batch(values, batch, batch_size, 0.0)
+    padded, _ = pad_by_batch(values, batch, batch_size, 0.0, segments)
     return padded.sum(1)
 
 
-def segment_mean(values: Tensor, batch: Tensor, batch_size: int) -> Tensor:
+def segment_mean(
+    values: Tensor, batch: Tensor, batch_size: int, segments: Segments | None = None
+) -> Tensor:
     """(N, C) -> (B, C) per-scan means; raises on a scan without rows."""
-    counts = segment_counts(batch, batch_size)
-    require_nonempty(counts, "helios_lpr.model.segment.segment_mean")
+    seg = segments_of(batch, batch_size) if segments is None else segments
+    if seg.empty:
+        raise ValueError(
+            f"helios_lpr.model.segment.segment_mean: scan(s) {seg.empty} of the batch have no "
+            "voxels"
+        )
     shape = (batch_size,) + (1,) * (values.dim() - 1)
-    return segment_sum(values, batch, batch_size) / counts.reshape(shape).to(values.dtype)
+    return segment_sum(values, batch, batch_size, seg) / seg.counts.reshape(shape).to(values.dtype)
 
 
 def segment_max(values: Tensor, batch: Tensor, batch_size: int) -> Tensor:
