@@ -197,6 +197,14 @@ def time_maps(model, scans, repeats: int, sync, clock=time.perf_counter) -> dict
     return {k: statistics.median(t) for k, t in times.items()}
 
 
+def maps_summary(t: dict[str, float]) -> str:
+    share = 100 * t["maps"] / (t["maps"] + t["compute"])
+    return (
+        f"build_maps {t['maps']:.1f} ms + describe_maps {t['compute']:.1f} ms (map builder "
+        f"{share:.0f} %); forward {t['forward']:.1f} ms"
+    )
+
+
 def stage_shares(model, scans, sync, clock=time.perf_counter) -> dict[str, float]:
     from helios_lpr.model.aggregation import SALAD
     from helios_lpr.model.attention import LocalSphericalAttention
@@ -273,12 +281,7 @@ def main() -> None:
             low = row["naive"][1] / row["auto"][1]
             print(f"{'':9s} ratio naive / auto: {med:.2f}x median, {low:.2f}x min")
         if args.maps:
-            t = time_maps(model, scans, args.repeats, sync, clock)
-            print(
-                f"{'':9s} build_maps {t['maps']:.1f} ms + describe_maps {t['compute']:.1f} ms "
-                f"(map builder {100 * t['maps'] / (t['maps'] + t['compute']):.0f} %); "
-                f"forward {t['forward']:.1f} ms"
-            )
+            print(f"{'':9s} {maps_summary(time_maps(model, scans, args.repeats, sync, clock))}")
         if args.amp:
             from helios_lpr.model.precision import amp_enabled
 

@@ -21,3 +21,17 @@ def lidar_like_scan(
     centres = rng.uniform(-radius_m / 2, radius_m / 2, (8, 2))[rng.integers(0, 8, m)]
     poles = np.concatenate([centres + rng.normal(0, 0.2, (m, 2)), rng.uniform(-1.8, 8, (m, 1))], 1)
     return torch.from_numpy((np.concatenate([ground, walls, poles]) / 100.0).astype(np.float32))
+
+
+def real_benchmark_scans(real_file) -> list[torch.Tensor]:
+    """The real HeLiPR Aeva and Avia samples after the benchmark preprocessing (/100 units, 8192
+    points; ``real_file`` is conftest's fixture, which skips when a sample is absent)."""
+    from helios_lpr.io import load_scan
+    from helios_lpr.io.preprocess import to_benchmark
+
+    rng = np.random.default_rng(0)
+    scans = []
+    for relative, fmt in (("helipr_aeva/000000.bin", "aeva"), ("helipr_avia/000000.bin", "avia")):
+        points_m = load_scan(real_file(relative), fmt)
+        scans.append(torch.from_numpy(to_benchmark(points_m, rng)[:, :3]))
+    return scans

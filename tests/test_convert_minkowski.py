@@ -26,6 +26,7 @@ def _import_minkowski():
 
 ME = _import_minkowski()
 
+from _model_helpers import real_benchmark_scans  # noqa: E402
 from helios_lpr.model.backbone import SparseAttention  # noqa: E402
 from helios_lpr.model.convert import (  # noqa: E402
     authors_name,
@@ -198,18 +199,6 @@ class MinkowskiBackbone:
             side = self.conv(lateral[0], f"laterals.{i}.0", finer)
             x = x + self.attention(lateral[1], side, batch_size)
         return x
-
-
-def real_benchmark_scans(real_file) -> list[torch.Tensor]:
-    from helios_lpr.io import load_scan
-    from helios_lpr.io.preprocess import to_benchmark
-
-    rng = np.random.default_rng(0)
-    scans = []
-    for relative, fmt in (("helipr_aeva/000000.bin", "aeva"), ("helipr_avia/000000.bin", "avia")):
-        points_m = load_scan(real_file(relative), fmt)
-        scans.append(torch.from_numpy(to_benchmark(points_m, rng)[:, :3]))
-    return scans
 
 
 @pytest.mark.parametrize("authors_compat", [True, False])

@@ -18,6 +18,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from _model_helpers import real_benchmark_scans
 from helios_lpr.model import sptr_arithmetic as sptr
 from helios_lpr.model.attention import LocalSphericalAttention
 from helios_lpr.model.convert import build_target, convert_state_dict
@@ -249,18 +250,6 @@ def test_attention_equals_the_restated_authors_function_on_edge_voxels(rng, chan
     assert _relative_error(ours, theirs) < 1e-5
 
 
-def _real_scans(real_file) -> list[torch.Tensor]:
-    from helios_lpr.io import load_scan
-    from helios_lpr.io.preprocess import to_benchmark
-
-    rng = np.random.default_rng(0)
-    scans = []
-    for relative, fmt in (("helipr_aeva/000000.bin", "aeva"), ("helipr_avia/000000.bin", "avia")):
-        points_m = load_scan(real_file(relative), fmt)
-        scans.append(torch.from_numpy(to_benchmark(points_m, rng)[:, :3]))
-    return scans
-
-
 def _attention_modules(model) -> list[LocalSphericalAttention]:
     return [m for m in model.modules() if isinstance(m, LocalSphericalAttention)]
 
@@ -269,7 +258,7 @@ def _attention_modules(model) -> list[LocalSphericalAttention]:
 def test_converted_network_equals_the_restated_authors_attention_on_real_scans(real_file, name):
     import test_model_convert as layout
 
-    scans = _real_scans(real_file)
+    scans = real_benchmark_scans(real_file)
     model, _ = build_target(name)
     convert_state_dict(layout.authors_state(name, seed=7), model)
     model.eval()
@@ -300,7 +289,7 @@ def test_converted_network_equals_the_restated_authors_attention_on_real_scans(r
 
 
 def test_authors_windows_quantise_the_real_scans_with_zero_points_kept(real_file):
-    scans = _real_scans(real_file)
+    scans = real_benchmark_scans(real_file)
     voxels = quantize(scans[:1], keep_zero_points=True)
     plan = SphericalWindows(1.8, 1.8, 10.0, authors_compat=True).plan(voxels.coords, "pow2")
     assert int(plan.window_sizes.sum()) == voxels.coords.shape[0]
