@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Create or reuse .venv and install helios-lpr with its test tools and the simulator (`.[dev,sim]`).
+# Create or reuse .venv and install helios-lpr with its test tools, the simulator and the ONNX
+# export (`.[dev,sim,onnx]`: tests/test_deploy_onnx.py runs in the default suite).
 # Sourced by demo.sh and test.sh.
 # torch comes first and explicitly as the CPU build: torch==$HELIOS_TORCH_VERSION (2.13.0) from
 # PyTorch's CPU index ($HELIOS_TORCH_INDEX, https://download.pytorch.org/whl/cpu), so nothing pulls
@@ -28,6 +29,6 @@ if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ] \
   if [ -n "$CONSTRAINTS" ]; then
     pins=(-c "$CONSTRAINTS")
   fi
-  python -m pip install -q "${pins[@]}" -e "${ROOT}[dev,sim]"
+  python -m pip install -q "${pins[@]}" -e "${ROOT}[dev,sim,onnx]"
   touch "$STAMP"
 fi

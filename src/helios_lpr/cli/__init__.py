@@ -9,6 +9,7 @@ from helios_lpr.cli import (  # noqa: F401  (importing registers the commands)
     demo_cmd,
     describe_cmd,
     evaluate_cmd,
+    export_cmd,
     mine_cmd,
     overlap_cmd,
     places_cmd,
