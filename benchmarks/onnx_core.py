@@ -1,0 +1,92 @@
+"""onnxruntime's dense core against eager PyTorch, ms per scan on the inference benchmark's scans.
+
+Per model: exports the core (random weights, torch seed 0) to a temporary file, then times,
+interleaved scan by scan at batch 1: the eager forward, eager ``describe_maps`` on prebuilt maps,
+onnxruntime on the same maps (layout v1 arrays) and the whole ``OnnxDescriber`` path (build_maps,
+arrays, onnxruntime). Prints medians and the largest |ORT - eager| of the descriptors.
+
+    python benchmarks/onnx_core.py --threads 1 2 --models helios-s helios
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from helios_lpr.deploy import export_model  # noqa: E402
+from helios_lpr.deploy.layout import input_names, maps_arrays  # noqa: E402
+from helios_lpr.model import build_model  # noqa: E402
+from inference import load_scans  # noqa: E402
+
+
+def time_model(name: str, scans, threads: int, repeats: int, folder: Path) -> dict[str, float]:
+    import onnxruntime as ort
+
+    torch.manual_seed(0)
+    model = build_model(name).eval()
+    core = folder / f"{name}.onnx"
+    if not core.exists():
+        export_model(model, name, {}, core)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    session = ort.InferenceSession(str(core), options, ["CPUExecutionProvider"])
+    torch.set_num_threads(threads)
+    times: dict[str, list[float]] = {"eager": [], "eager maps+compute": [], "eager compute": [],
+                                     "ort compute": [], "ort maps+compute": []}  # fmt: skip
+    worst = 0.0
+    clock = time.perf_counter
+    with torch.inference_mode():
+        for step in range(repeats + 1):
+            for s in scans:
+                t0 = clock()
+                expected = model([s])
+                t1 = clock()
+                maps = model.build_maps([s])
+                t2 = clock()
+                model.describe_maps(maps)
+                t3 = clock()
+                arrays = maps_arrays(maps)
+                feed = {n: arrays[n] for n in input_names()}
+                t4 = clock()
+                got = session.run(None, feed)[0]
+                t5 = clock()
+                if step == 0:  # warm-up
+                    continue
+                worst = max(worst, float(np.abs(got - expected.numpy()).max()))
+                times["eager"].append(t1 - t0)
+                times["eager maps+compute"].append(t3 - t1)
+                times["eager compute"].append(t3 - t2)
+                times["ort compute"].append(t5 - t4)
+                times["ort maps+compute"].append((t2 - t1) + (t5 - t3))
+    result = {k: 1000 * statistics.median(v) for k, v in times.items()}
+    result["max |ort - eager|"] = worst
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--models", nargs="+", default=["helios-s", "helios"])
+    args = parser.parse_args()
+    scans, names = load_scans(np.random.default_rng(0))
+    print(f"scans: {', '.join(names)}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for threads in args.threads:
+            for name in args.models:
+                row = time_model(name, scans, threads, args.repeats, Path(tmp))
+                text = ", ".join(f"{k} {v:.3g}" for k, v in row.items())
+                print(f"{name:9s} {threads} thread(s), ms/scan median: {text}")
+
+
+if __name__ == "__main__":
+    main()
