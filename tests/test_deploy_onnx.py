@@ -15,6 +15,9 @@ from helios_lpr.deploy.layout import as_tensors, input_names, maps_arrays
 from helios_lpr.model import build_model
 from helios_lpr.model.checkpoint import load_model, save_checkpoint
 
+# exporting takes about a minute on two quiet cores, several on a loaded machine
+pytestmark = pytest.mark.timeout(1200)
+
 
 def _model(name: str, seed: int = 5, **overrides):
     torch.manual_seed(seed)

@@ -3,8 +3,8 @@
 ``export_model(model, name, overrides, out)`` writes ``core.onnx`` (the features-to-descriptor
 graph, every map an input; layout v1 in ``layout.py``) with the registry name and overrides in
 its metadata. ``OnnxDescriber(path)`` describes clouds with it: the benchmark preprocessing, the
-map builder (``build_maps`` of a network built from the metadata; its weights are not used) and
-one onnxruntime session, behind the ``describe(scans_m) -> (B, D)`` interface of
+NumPy map builder (``numpy_maps.py``, equal to ``build_maps`` array by array; checked at export)
+and one onnxruntime session, behind the ``describe(scans_m) -> (B, D)`` interface of
 ``helios_lpr.inference.describe``. Needs the ``onnx`` extra (onnx, onnxruntime, onnxscript).
 """
 
@@ -19,32 +19,51 @@ import numpy as np
 
 
 def export_model(model: Any, name: str, overrides: dict[str, Any], out: str | Path) -> Path:
-    """Write ``model``'s dense core to ``out`` (ONNX), traced on a synthetic scan."""
+    """Write ``model``'s dense core to ``out`` (ONNX), traced on a synthetic scan.
+
+    Raises ValueError when the core cannot reproduce ``model`` or the NumPy map builder
+    (``numpy_maps``) does not reproduce its maps (another window configuration, say).
+    """
     import torch
 
     from helios_lpr.deploy.core import check_exportable, export_onnx
-    from helios_lpr.deploy.layout import maps_arrays
+    from helios_lpr.deploy.layout import input_names, maps_arrays
+    from helios_lpr.deploy.numpy_maps import build_arrays
 
     check_exportable(model)
-    rng = np.random.default_rng(0)
-    radius = rng.uniform(0.02, 0.6, 4000)  # /100 units: 2-60 m
-    angle = rng.uniform(-np.pi, np.pi, 4000)
-    height = rng.uniform(-0.02, 0.06, 4000)
-    cloud = np.stack([radius * np.cos(angle), radius * np.sin(angle), height], 1)
+    cloud = _example_cloud()
+    authors = bool(getattr(model, "keep_zero_points", False))
     with torch.no_grad():
-        example = maps_arrays(model.eval().build_maps([torch.from_numpy(cloud.astype(np.float32))]))
-    metadata = {"model": name, "overrides": json.dumps(overrides), "format": "helios-lpr-core/1"}
+        example = maps_arrays(model.eval().build_maps([torch.from_numpy(cloud)]))
+    mine = build_arrays(cloud, authors)
+    if any(not np.array_equal(example[n], mine[n]) for n in input_names()):
+        raise ValueError(f"the maps of {name} {overrides} differ from the NumPy map builder's")
+    metadata = {
+        "model": name,
+        "overrides": json.dumps(overrides),
+        "format": "helios-lpr-core/1",
+        "authors_compat": json.dumps(authors),
+        "clusters": str(int(model.aggregator.clusters)),
+    }
     return export_onnx(model, example, out, metadata)
 
 
+def _example_cloud(n: int = 4000) -> np.ndarray:
+    """(n, 3) float32 /100 units: a ground disc of 2-60 m radius with some height spread."""
+    rng = np.random.default_rng(0)
+    radius, angle = rng.uniform(0.02, 0.6, n), rng.uniform(-np.pi, np.pi, n)
+    cloud = np.stack([radius * np.cos(angle), radius * np.sin(angle), rng.uniform(-0.02, 0.06, n)])
+    return cloud.T.astype(np.float32)
+
+
 class OnnxDescriber:
-    """Descriptors of clouds in metres through an exported core (onnxruntime, CPU by default)."""
+    """Descriptors of clouds in metres through an exported core: the NumPy map builder and one
+    onnxruntime session (CPU by default); no network is built."""
 
     def __init__(self, path: str | Path, threads: int | None = None) -> None:
         import onnxruntime as ort
 
         from helios_lpr.deploy.layout import MAPS_LAYOUT
-        from helios_lpr.model import build_model
 
         path = Path(path)
         options = ort.SessionOptions()
@@ -59,23 +78,21 @@ class OnnxDescriber:
             raise ValueError(f"core {path}: maps layout {meta.get('maps_layout')!r}, "
                              f"expected {MAPS_LAYOUT!r}")  # fmt: skip
         self.name, self.overrides = meta["model"], json.loads(meta.get("overrides", "{}"))
-        self.maps_model = build_model(self.name, **self.overrides).eval()  # configuration only
-        self.descriptor_dim = int(self.maps_model.descriptor_dim)
+        self.authors_compat = json.loads(meta.get("authors_compat", "false"))
+        self.clusters = int(meta.get("clusters", "0"))
+        self.descriptor_dim = int(self.session.get_outputs()[0].shape[1])
         self.inputs = [i.name for i in self.session.get_inputs()]
 
     def describe_points(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) float32 benchmark-unit points of one scan -> (D,) descriptor."""
-        import torch
+        from helios_lpr.deploy.numpy_maps import build_arrays
 
-        from helios_lpr.deploy.layout import maps_arrays
-
-        with torch.inference_mode():
-            arrays = maps_arrays(self.maps_model.build_maps([torch.from_numpy(points)]))
-        clusters = self.maps_model.aggregator.clusters
-        if self.overrides.get("authors_compat") and arrays["subm1"].shape[0] <= clusters:
+        arrays = build_arrays(points, self.authors_compat)
+        voxels = arrays["subm1"].shape[0]  # at stride 4
+        if self.authors_compat and voxels <= self.clusters:
             raise ValueError(  # the traced graph has no branch for the authors' SALAD padding
-                f"the exported {self.name} core needs more than {clusters} stride-4 voxels, the "
-                f"scan has {arrays['subm1'].shape[0]}"
+                f"the exported {self.name} core needs more than {self.clusters} stride-4 voxels, "
+                f"the scan has {voxels}"
             )
         return self.session.run(None, {name: arrays[name] for name in self.inputs})[0][0]
 

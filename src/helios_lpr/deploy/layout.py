@@ -11,7 +11,8 @@ l = 0..3 (strides 2, 4, 8, 16) and the stride-1 voxels:
   its offset, N_coarse elsewhere;
 - ``{cubic,spherical}_keys{l}`` (N_{l+1}, S) token rows of each query's window (padded with the
   window's first token), ``..._mask{l}`` (N_{l+1}, S) bool real keys, ``..._rows{l}``
-  (N_{l+1}, S, 3) flat RPE rows a L + r_a(i, j) into a table viewed as (3 L, heads, 16).
+  (N_{l+1}, S, 3) flat RPE rows a L + r_a(i, j) into a table viewed as (3 L, heads, 16), 0 on
+  padded slots.
 """
 
 from __future__ import annotations
@@ -44,21 +45,23 @@ def _plan(cache: dict, kind: str) -> WindowPlan:
 
 def query_tables(plan: WindowPlan, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A window plan -> per-query (N, S) keys, (N, S) mask, (N, S, 3) flat RPE rows."""
-    width = max(bucket.tokens.shape[1] for bucket in plan.buckets)
+    width = int(plan.window_sizes.max())  # the largest window: no slot beyond it is real
     keys = np.zeros((n, width), dtype=np.int64)
     mask = np.zeros((n, width), dtype=bool)
     rows = np.zeros((n, width, 3), dtype=np.int64)
     used = plan.rpe_rows
     for bucket in plan.buckets:
         tokens, valid = bucket.tokens.numpy(), bucket.valid.numpy()  # (W, S) each
-        w, s = tokens.shape
+        s = tokens.shape[1]
         flat = used[bucket.rpe].numpy()  # (W, S, S, 3) rows of the full flat table
         window, slot = np.nonzero(valid)  # real queries
         query = tokens[window, slot]
-        keys[query, :s] = tokens[window]
+        s = min(s, width)  # a bucket's capacity may exceed the largest window
+        keys[query, :s] = tokens[window, :s]
         keys[query, s:] = tokens[window, :1]
-        mask[query, :s] = valid[window]
-        rows[query, :s] = flat[window, slot]
+        mask[query, :s] = valid[window, :s]
+        rows[query, :s] = flat[window, slot, :s]
+    rows[~mask] = 0  # padded slots (masked out)
     return keys, mask, rows
 
 
