@@ -245,13 +245,29 @@ def up_map(coarse: SparseTensor, fine: SparseTensor) -> torch.Tensor:
     return nbr
 
 
+def cached_up_map(
+    coarse: SparseTensor, fine: SparseTensor, with_pairs: bool
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, list[int]] | None]:
+    """``up_map(coarse, fine)`` and (``with_pairs``) its offset-sorted pairs, kept in fine's
+    cache while the coarse voxels are the same coordinate tensor."""
+    entry = fine.cache.get("up")
+    if entry is None or entry[0] is not coarse.coords:
+        entry = [coarse.coords, up_map(coarse, fine), None]
+        fine.cache["up"] = entry
+    if with_pairs and entry[2] is None:
+        entry[2] = _pairs(entry[1], coarse.coords.shape[0])
+    return entry[1], entry[2] if with_pairs else None
+
+
 def _parents_in(coarse: SparseTensor, fine: SparseTensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(parent row in coarse, offset index) of every fine voxel."""
     if coarse.stride != 2 * fine.stride:
         raise ValueError(f"transposed conv needs stride {2 * fine.stride}, got {coarse.stride}")
     dmap = down_map(fine)
-    if dmap.parent_coords.shape != coarse.coords.shape or not torch.equal(
-        dmap.parent_coords, coarse.coords
+    same = dmap.parent_coords is coarse.coords  # the usual case: coarse came from fine's down map
+    if not same and (
+        dmap.parent_coords.shape != coarse.coords.shape
+        or not torch.equal(dmap.parent_coords, coarse.coords)
     ):
         # The coarse tensor was not made from `fine` by a down conv: look the parents up by key.
         parent_rows = _lookup(coarse, coords_to_keys(dmap.parent_coords))
@@ -619,10 +635,7 @@ class SparseConvTranspose(nn.Module):
             raise ValueError(
                 f"expected {self.in_channels} input channels, got {coarse.feats.shape[1]}"
             )
-        nbr = up_map(coarse, fine)
-        pairs = (
-            _pairs(nbr, coarse.coords.shape[0]) if self.algorithm in ("auto", "grouped") else None
-        )
+        nbr, pairs = cached_up_map(coarse, fine, self.algorithm in ("auto", "grouped"))
         feats = apply_kernel_map(coarse.feats, self.weight, nbr, self.algorithm, pairs=pairs)
         return SparseTensor(fine.coords, feats, fine.stride, fine.batch_size, fine.cache)
 
