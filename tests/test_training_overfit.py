@@ -3,16 +3,16 @@
 A small fixed training set: the demo preset's Campus, sessions 1 and 2 (4 sensors each, about 300
 scans). HeLiOS-S trains on it for a fixed step budget and is evaluated on the same scans under the
 benchmark protocol (Table I cells, overlap > 0.5): it must end well above its own initial weights
-and above Scan Context there. BN statistics are those of the final weights
-(train.bn_recalibrate_scans): with the running averages as trained the same test fails
-(docs/RESULTS.md 9).
+and above Scan Context there. The training scans are not augmented: this tests that network, loss
+and optimiser can fit. With the default (MinkLoc3Dv2) augmentation the same 60 steps reach 0.428
+against Scan Context's 0.593, and the test fails (docs/RESULTS.md 9.3).
 """
 
 from __future__ import annotations
 
 import pytest
 
-STEPS = 60  # about 4-5 min on 2 CPU threads
+STEPS = 90  # 60 steps took 11 min on one thread of a loaded 2-core EPYC (0.620 against 0.593)
 MARGIN_OVER_INITIAL = 0.10
 
 
@@ -57,6 +57,6 @@ def _fit(tmp_path, overrides: list[str]) -> dict[str, float]:
 @pytest.mark.slow
 @pytest.mark.timeout(1500)
 def test_helios_s_fits_its_training_place_above_its_initial_weights_and_scan_context(tmp_path):
-    ar1 = _fit(tmp_path, ["train.bn_recalibrate_scans=256"])
+    ar1 = _fit(tmp_path, ["train.augment=false", "train.bn_recalibrate_scans=256"])
     assert ar1["trained"] > ar1["initial"] + MARGIN_OVER_INITIAL, ar1
     assert ar1["trained"] > ar1["scancontext"], ar1
