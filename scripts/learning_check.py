@@ -167,12 +167,8 @@ def training_place(train_root: Path, setting: str | None) -> str | None:
 def evaluate_place(describer_retriever, root: Path, place: str, stride: int, cache: Path):
     """One place of a split (every ``stride``-th scan of each folder), descriptors cached."""
     from helios_lpr.config import HeliosConfig
+    from helios_lpr.demo import cached_descriptors
     from helios_lpr.evaluation import evaluate
-    from helios_lpr.evaluation.descriptors import (
-        describe_location,
-        load_descriptors,
-        save_descriptors,
-    )
     from helios_lpr.io import load_location
     from helios_lpr.overlap import load_overlap
     from helios_lpr.training.validation import subsample_place
@@ -182,12 +178,8 @@ def evaluate_place(describer_retriever, root: Path, place: str, stride: int, cac
     location, overlap = subsample_place(
         location, load_overlap(root / f"overlap_{place}.npz", location), stride)
     cache.mkdir(parents=True, exist_ok=True)
-    path = cache / f"descriptors_{place}_stride{stride}.npz"
-    if path.exists():
-        desc = load_descriptors(path)
-    else:
-        desc = describe_location(location, describer, progress=False)
-        save_descriptors(path, desc)
+    desc = cached_descriptors(cache / f"descriptors_{place}_stride{stride}.npz", location,
+                              describer, False)
     return evaluate(desc, overlap, location, HeliosConfig().eval, retriever=retriever)
 
 

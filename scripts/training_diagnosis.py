@@ -357,7 +357,7 @@ def cmd_curves(args: argparse.Namespace) -> dict:
                     va="bottom", color="dimgrey")
     ax.set(xlabel="optimiser step", ylabel="mean AR@1", title=args.title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(args.png, dpi=110)
     return report

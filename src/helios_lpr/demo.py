@@ -252,25 +252,31 @@ def describe_and_evaluate(
 ) -> Any:
     """Descriptors of the split's place(s) (cached as .npz in `cache`) and their evaluation."""
     from helios_lpr.evaluation import evaluate
-    from helios_lpr.evaluation.descriptors import (
-        describe_location,
-        load_descriptors,
-        save_descriptors,
-    )
     from helios_lpr.evaluation.protocol import merge_results
 
     results = []
     for location, overlap in test_location(data_dir, split):
         path = cache / f"descriptors_{location.place}.npz"
-        if path.exists():
-            desc = load_descriptors(path)
-        else:
-            desc = describe_location(location, describer, progress=progress)
-            save_descriptors(path, desc)
+        desc = cached_descriptors(path, location, describer, progress)
         results.append(evaluate(desc, overlap, location, HeliosConfig().eval, retriever=retriever))
     result = merge_results(results, method=method) if len(results) > 1 else results[0]
     result.method = method
     return result
+
+
+def cached_descriptors(path: Path, location: Any, describer, progress: bool) -> dict:
+    """The location's descriptors from ``path`` (.npz), described and saved there when absent."""
+    from helios_lpr.evaluation.descriptors import (
+        describe_location,
+        load_descriptors,
+        save_descriptors,
+    )
+
+    if path.exists():
+        return load_descriptors(path)
+    desc = describe_location(location, describer, progress=progress)
+    save_descriptors(path, desc)
+    return desc
 
 
 def runtime_of(describer, retriever, data_dir: Path, n_scans: int) -> Any:
