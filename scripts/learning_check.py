@@ -69,7 +69,7 @@ def main() -> None:
     from helios_lpr.training.checkpoint import load_model
     from helios_lpr.training.loop import train
     from helios_lpr.training.plot import plot_training_curves
-    from helios_lpr.training.validation import mean_ar1
+    from helios_lpr.training.validation import mean_ar1, training_place
 
     args.out.mkdir(parents=True, exist_ok=True)
     milestones = [1000] if args.constant_lr else scaled_milestones(args.epochs)
@@ -153,15 +153,6 @@ def main() -> None:
                      indent=1))
     curves = args.out / "curves.png"
     print(f"training: {train_s:.0f} s wall, {train_cpu_s:.0f} s CPU; curves: {curves}")
-
-
-def training_place(train_root: Path, setting: str | None) -> str | None:
-    """The place ``train.train_place`` names ("auto": the split's first), None when off."""
-    from helios_lpr.io import list_places
-
-    if not setting:
-        return None
-    return list_places(train_root)[0] if setting == "auto" else setting
 
 
 def evaluate_place(describer_retriever, root: Path, place: str, stride: int, cache: Path):

@@ -243,7 +243,7 @@ def loss_terms(model, pairs, scans_of, config, batches: list[list[int]]) -> dict
     """Per training batch (no optimiser step): AP as TSAP computes it and with semis as negatives,
     each weighted term's gradient norm, and the guided triplets' active fractions."""
     from helios_lpr.losses import masks_from_overlap
-    from helios_lpr.losses.guided_triplet import triplet_term
+    from helios_lpr.losses.guided_triplet import WEIGHTS, triplet_term
     from helios_lpr.losses.tsap import truncated_smooth_ap
 
     m = config.mining
@@ -261,7 +261,7 @@ def loss_terms(model, pairs, scans_of, config, batches: list[list[int]]) -> dict
                                         config.loss.tsap_tau, config.loss.tsap_positives)
         ps, n_ps = triplet_term(emb, masks, "ps", config.loss.margin_ps)
         sn, n_sn = triplet_term(emb, masks, "sn", config.loss.margin_sn)
-        w = (0.8, 0.1, 0.1) if config.loss.weights == "code" else (1.0, 0.1, 0.1)
+        w = WEIGHTS[config.loss.weights]
         norms = {}
         for name, term in (("tsap", w[0] * tsap), ("ps", w[1] * ps), ("sn", w[2] * sn)):
             grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)

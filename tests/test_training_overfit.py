@@ -27,7 +27,7 @@ def _fit(tmp_path, overrides: list[str]) -> dict[str, float]:
     from helios_lpr.training.bn_stats import untrained_reference
     from helios_lpr.training.checkpoint import load_model
     from helios_lpr.training.loop import train
-    from helios_lpr.training.validation import SplitValidator
+    from helios_lpr.training.validation import SplitValidator, mean_ar1
 
     data = tmp_path / "data"
     simulate("demo", data, seed=0, progress=False, places=["Campus"], sessions=[1, 2])
@@ -49,8 +49,6 @@ def _fit(tmp_path, overrides: list[str]) -> dict[str, float]:
     method = METHODS["scancontext"]
     sc = describe_and_evaluate("scancontext", handcrafted_describer(method),
                                method_retriever(method), data, tmp_path / "sc", False, "train")
-    from helios_lpr.training.validation import mean_ar1
-
     return {"trained": trained, "initial": initial, "scancontext": mean_ar1(sc)}
 
 

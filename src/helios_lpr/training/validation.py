@@ -137,21 +137,28 @@ class Validators:
         return out
 
 
+def training_place(train_root: str | Path, setting: str | None) -> str | None:
+    """The place ``train.train_place`` names: "auto" = the training split's first; None when
+    off."""
+    from helios_lpr.io import list_places
+
+    if not setting:
+        return None
+    if setting != "auto":
+        return setting
+    places = list_places(train_root)
+    if not places:
+        raise ValueError(f"{train_root}: training split has no places")
+    return places[0]
+
+
 def training_place_validator(
     train_root: str | Path, config: Any, device: torch.device
 ) -> SplitValidator | None:
-    """``train.train_place`` (a place of the training split, or "auto" = its first) as a
-    ``train_ar1`` validator; None when it is off."""
-    from helios_lpr.io import list_places
-
-    place = config.train.train_place
-    if not place:
+    """``train.train_place`` as a ``train_ar1`` validator; None when it is off."""
+    place = training_place(train_root, config.train.train_place)
+    if place is None:
         return None
-    if place == "auto":
-        places = list_places(train_root)
-        if not places:
-            raise ValueError(f"{train_root}: training split has no places")
-        place = places[0]
     return SplitValidator(
         train_root, config, device, [place], config.train.train_place_stride, "train_ar1"
     )
