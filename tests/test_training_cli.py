@@ -95,3 +95,26 @@ def test_train_place_names_the_places_of_the_split_when_it_is_not_one(dataset, t
         "--set", "overlap.workers=1", "--set", "train.train_place=Nowhere"])
     assert result.exit_code != 0 and "no place Nowhere" in result.output
     assert "Lane" in result.output
+
+
+def test_val_stride_validates_a_fixed_subsample_of_every_validation_folder(dataset):
+    import torch
+
+    from helios_lpr.config import HeliosConfig
+    from helios_lpr.training.dataset import cache_overlaps
+    from helios_lpr.training.validation import SplitValidator
+
+    config = HeliosConfig()
+    config.overlap.workers = 1
+    cache_overlaps(dataset / "val", config, progress=False)
+    full = SplitValidator(dataset / "val", config, torch.device("cpu"))
+    every_third = SplitValidator(dataset / "val", config, torch.device("cpu"), stride=3)
+    (location, whole, _), = full.places
+    (sub, overlap, scans), = every_third.places
+    rows = []
+    for seq, kept, start in zip(location.sequences, sub.sequences, location.offsets, strict=False):
+        assert kept.scan_paths == seq.scan_paths[::3]  # the same rows on every call
+        assert len(scans[kept.name]) == len(kept.scan_paths) < len(seq.scan_paths)
+        rows.extend(start + np.arange(0, len(seq.scan_paths), 3))
+    np.testing.assert_array_equal(overlap.matrix.toarray(),
+                                  whole.matrix.toarray()[np.ix_(rows, rows)])

@@ -131,6 +131,9 @@ class TrainConfig(Section):
     steps_per_epoch: int | None = Field(None, ge=1)
     val_before: bool = False  # validate the untrained network first: metrics.csv row "epoch 0"
     val_batch_size: int = Field(64, ge=1)
+    # validate on every n-th scan of each validation folder (1 = all; a fixed subsample, so a
+    # large validation place costs less per validation on a CPU)
+    val_stride: int = Field(1, ge=1)
     # a training place also evaluated at every validation (Table I cells of that place of the
     # training split, as `train_ar1`): does the network fit what it trains on? "auto" = the first
     # place of the split; null = off

@@ -488,7 +488,8 @@ def train(
     scans = ScanStore(train_root, pairs.scan_paths, config.data.scale_m)
     validator = None
     if info.is_main:  # the train_ar1 place's overlap matrix was cached with the tuples
-        checks = [SplitValidator(val_root, config, device)] if has_val else []
+        checks = ([SplitValidator(val_root, config, device, stride=config.train.val_stride)]
+                  if has_val else [])
         if validate:
             checks.append(training_place_validator(train_root, config, device))
         checks = [c for c in checks if c is not None]
