@@ -99,3 +99,27 @@ def test_export_refuses_a_network_without_a_dense_core_in_one_line(tmp_path):
     assert "HeLiOS networks" in result.output and not out.exists()
     result = CliRunner().invoke(app, ["export", "--weights", "x", "--out", str(out)])
     assert result.exit_code == 2 and "--weights goes with --model" in result.output
+
+
+def test_onnx_describer_runs_where_torch_cannot_be_imported(exported, tmp_path):
+    import subprocess
+    import sys
+
+    from helios_lpr.deploy import OnnxDescriber
+
+    _, core = exported
+    cloud = lidar_like_scan(np.random.default_rng(6), n=9000).numpy() * 100.0  # metres
+    np.save(tmp_path / "cloud.npy", cloud)
+    script = (
+        "import sys; sys.modules['torch'] = None\n"  # any `import torch` now raises ImportError
+        "import numpy as np\n"
+        "from helios_lpr.deploy import OnnxDescriber\n"
+        f"d = OnnxDescriber({str(core)!r}, threads=1)\n"
+        f"out = d.describe([np.load({str(tmp_path / 'cloud.npy')!r})])\n"
+        f"np.save({str(tmp_path / 'out.npy')!r}, out)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, run.stderr
+    expected = OnnxDescriber(core, threads=1).describe([cloud])
+    np.testing.assert_array_equal(np.load(tmp_path / "out.npy"), expected)

@@ -63,7 +63,7 @@ class OnnxDescriber:
     def __init__(self, path: str | Path, threads: int | None = None) -> None:
         import onnxruntime as ort
 
-        from helios_lpr.deploy.layout import MAPS_LAYOUT
+        from helios_lpr.deploy.numpy_maps import MAPS_LAYOUT
 
         path = Path(path)
         options = ort.SessionOptions()
@@ -103,7 +103,7 @@ class OnnxDescriber:
         rng: np.random.Generator | None = None,
     ) -> np.ndarray:
         """(B,) clouds (N_i, 3|4) in metres -> (B, D) float32, as ``inference.describe``."""
-        from helios_lpr.inference import to_model_input
+        from helios_lpr.io.model_input import to_model_input
 
         rng = np.random.default_rng(0) if rng is None else rng
         inputs = [to_model_input(s, rng, preprocess) for s in scans_m]

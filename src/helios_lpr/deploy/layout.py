@@ -20,12 +20,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from helios_lpr.deploy.numpy_maps import LEVELS, MAPS_LAYOUT, TOP_DOWN  # noqa: F401
 from helios_lpr.model.maps import Maps
 from helios_lpr.model.windows import WindowPlan
-
-MAPS_LAYOUT = "helios-lpr-maps/1"
-LEVELS = 4
-TOP_DOWN = 2
 
 
 def _level_caches(maps: Maps) -> list[dict]:

@@ -13,7 +13,9 @@ import math
 
 import numpy as np
 
+MAPS_LAYOUT = "helios-lpr-maps/1"  # the version of the layout (docs/EXPORT.md)
 LEVELS = 4
+TOP_DOWN = 2  # top-down levels (onto strides 8, then 4)
 BINS = 24
 CUBIC_ROWS, SPHERICAL_ROWS = 2 * BINS - 1, 2 * BINS
 STEP = 0.01  # /100 units -> 1 m voxels
