@@ -10,6 +10,7 @@ unit and reference (relative ns, relative s, absolute ns or s).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -170,37 +171,85 @@ def write_raw_sequence_bag(
     storage: str,
     layouts: dict[str, str] | None = None,
     sensors: tuple[str, ...] | None = None,
+    tf: bool = True,
 ) -> Path:
     """Write a raw HeLiPR sequence folder as one bag: topic `/<sensor>/points` per sensor in its
-    layout (`DEFAULT_LAYOUTS` unless `layouts` says otherwise), `/tf` from the ground truth."""
-    from helios_lpr.io.bag_writer import BagWriter
-    from helios_lpr.io.poses import load_helipr_gt
-    from helios_lpr.io.records import load_records, name_stamp_ns, resolve_format
+    layout (`DEFAULT_LAYOUTS` unless `layouts` says otherwise), `/tf` from the ground truth
+    (`tf=False`: no poses in the bag, as a robot without localisation records it)."""
+    return write_raw_sessions_bag([sequence], out, storage, layouts, sensors, tf)
 
-    sequence, layouts = Path(sequence), {**DEFAULT_LAYOUTS, **(layouts or {})}
-    folders = sorted(p for p in (sequence / "LiDAR").iterdir() if p.is_dir())
-    events = []  # (stamp, order, kind, payload): written in time order
-    for folder in folders:
-        name = folder.name
-        if sensors is not None and name not in sensors:
-            continue
-        frame = f"{name.lower()}_frame"
-        gt_stamps, gt_poses = load_helipr_gt(sequence / "LiDAR_GT" / f"{name}_gt.txt")
-        for stamp, pose in zip(gt_stamps, gt_poses, strict=True):
-            events.append((int(stamp), 0, "tf", (frame, pose)))
-        for path in sorted(folder.glob("*.bin")):
-            stamp = name_stamp_ns(path)
-            fmt = resolve_format(path, name.lower())  # concrete: aeva25 or aeva29 for Aeva
-            records = load_records(path, fmt)
-            events.append((stamp, 1, "cloud", (name, frame, records, fmt)))
+
+def write_raw_sessions_bag(
+    sequences: Sequence[str | Path],
+    out: str | Path,
+    storage: str,
+    layouts: dict[str, str] | None = None,
+    sensors: tuple[str, ...] | None = None,
+    tf: bool = True,
+) -> Path:
+    """Write several raw sessions (e.g. `Town01`, `Town02` of `simulate --raw`) one after another
+    into ONE bag, as a robot that records a multi-session day in one file: the same topics and
+    frames for every session, the ground truth of all of them on one `/tf` (they share the world
+    frame). The sessions must follow each other in time (each starts after the previous one's last
+    stamp; the simulator's sessions are a day apart); ValueError naming the session otherwise."""
+    from helios_lpr.io.bag_writer import BagWriter
+
+    layouts = {**DEFAULT_LAYOUTS, **(layouts or {})}
+    if not sequences:
+        raise ValueError(f"{out}: no sessions to write")
+    events: list[tuple[int, int, str, tuple]] = []  # (stamp, order, kind, payload): in time order
+    previous_end, previous = None, None
+    for sequence in map(Path, sequences):
+        session = _session_events(sequence, sensors, tf)
+        if not session:
+            raise ValueError(f"{sequence}: no LiDAR scans")
+        first, last = min(e[0] for e in session), max(e[0] for e in session)
+        if previous_end is not None and first <= previous_end:
+            raise ValueError(
+                f"{sequence}: starts at {first} ns, before {previous} ends ({previous_end} ns); "
+                "sessions of one bag must follow each other in time"
+            )
+        previous_end, previous = last, sequence
+        events.extend(session)
     with BagWriter(out, storage) as bag:
         for stamp, _, kind, payload in sorted(events, key=lambda e: (e[0], e[1])):
             if kind == "tf":
                 bag.tf(stamp, "map", payload[0], payload[1])
                 continue
-            name, frame, records, fmt = payload
+            name, frame, path, fmt = payload
+            records = _load_records(path, fmt)
             _write_cloud(bag, f"/{name.lower()}/points", stamp, frame, records, fmt, layouts[name])
     return Path(out)
+
+
+def _session_events(
+    sequence: Path, sensors: tuple[str, ...] | None, tf: bool
+) -> list[tuple[int, int, str, tuple]]:
+    """Ground-truth poses (when `tf`) and scan files of one raw sequence as bag events; the scans
+    are read when written (one in memory at a time)."""
+    from helios_lpr.io.poses import load_helipr_gt
+    from helios_lpr.io.records import name_stamp_ns, resolve_format
+
+    events = []
+    for folder in sorted(p for p in (sequence / "LiDAR").iterdir() if p.is_dir()):
+        name = folder.name
+        if sensors is not None and name not in sensors:
+            continue
+        frame = f"{name.lower()}_frame"
+        if tf:
+            gt_stamps, gt_poses = load_helipr_gt(sequence / "LiDAR_GT" / f"{name}_gt.txt")
+            for stamp, pose in zip(gt_stamps, gt_poses, strict=True):
+                events.append((int(stamp), 0, "tf", (frame, pose)))
+        for path in sorted(folder.glob("*.bin")):
+            fmt = resolve_format(path, name.lower())  # concrete: aeva25 or aeva29 for Aeva
+            events.append((name_stamp_ns(path), 1, "cloud", (name, frame, path, fmt)))
+    return events
+
+
+def _load_records(path: Path, fmt: str) -> np.ndarray:
+    from helios_lpr.io.records import load_records
+
+    return load_records(path, fmt)
 
 
 def _write_cloud(bag, topic: str, stamp: int, frame: str, records, fmt: str, layout: str) -> None:
