@@ -19,6 +19,9 @@ def loops_cmd(
         ..., "--out", help="closures.csv, .g2o, .mcap, .db3 or .bag (repeatable)."
     ),
     plot: Path = typer.Option(None, "--plot", help="PNG of the trajectories and closure edges."),
+    report: Path = typer.Option(
+        None, "--report", help="Folder for report.html (counts, closure picture, closure list)."
+    ),
     prepared: Path = typer.Option(
         None, "--prepared", help="Bags: root of their benchmark folders (default: <db>_prepared)."
     ),
@@ -40,17 +43,25 @@ def loops_cmd(
     Outputs: CSV (query/match sequence and stamp ns, fitness, verified, 4x4 T_match_query), g2o
     (VERTEX_SE3:QUAT + EDGE_SE3:QUAT of the verified), a bag of pose_graph_tools_msgs/PoseGraphEdge
     on /loop_closures plus LIO-SAM's [t_cur, t_prev] on /lio_loop/loop_closure_detection.
+    --plot: PNG, verified edges green, rejected red; --report DIR: DIR/report.html with that
+    picture embedded (one self-contained file), the counts and the closure list.
 
     Examples:\n
       helios loops Yard01.mcap Yard02.mcap --db yard.sqlite --method solid --out closures.csv
-      --out closures.g2o --out closures.mcap --plot closures.png\n
+      --out closures.g2o --out closures.mcap --plot closures.png --report reports/yard\n
       helios loops data/robot/Yard01-Ouster --db yard.sqlite --out loops.csv
     """
     from tqdm import tqdm
 
     from helios_lpr.io.bags import BagError
     from helios_lpr.places import PlaceDatabase
-    from helios_lpr.places.loops import SUFFIXES, find_loops, plot_closures, write_closures
+    from helios_lpr.places.loops import (
+        SUFFIXES,
+        find_loops,
+        plot_closures,
+        write_closures,
+        write_loops_report,
+    )
     from helios_lpr.preparation.bags import benchmark_folders
 
     bad = [str(p) for p in outputs if p.suffix not in SUFFIXES]
@@ -67,10 +78,15 @@ def loops_cmd(
             write_closures(result, path)
         if plot is not None:
             plot_closures(result, plot)
+        if report is not None:
+            notes = {"inputs": [str(p) for p in inputs], "database": str(database), "k": k,
+                     "min_fitness": min_fitness, "exclude_recent_s": exclude_recent_s}  # fmt: skip
+            page = write_loops_report(result, report, notes=notes)
     except (OSError, ValueError, BagError) as exc:
         fail(str(exc))
     verified = sum(c.verified for c in result.closures)
     typer.echo(
         f"{len(result.vertices)} scans, {verified} verified closures, "
         f"{len(result.closures) - verified} rejected; wrote {', '.join(map(str, outputs))}"
+        + (f", {page}" if report is not None else "")
     )

@@ -12,6 +12,9 @@ Outputs, by file suffix (`write_closures`):
   `/loop_closures` (type LOOPCLOSE or REJECTED_LOOPCLOSE; keys = vertex ids of the g2o file),
   registered from its .msg text, and LIO-SAM's `std_msgs/Float64MultiArray` `[t_cur, t_prev]` (s)
   on `/lio_loop/loop_closure_detection` for the verified ones.
+
+Pictures: `plot_closures` (PNG: trajectories, verified edges green, rejected red) and
+`write_loops_report` (an HTML page with the counts, that picture embedded and the closure list).
 """
 
 from __future__ import annotations
@@ -151,6 +154,59 @@ def _information(fitness: float) -> str:
     return " ".join(f"{v:g}" for v in values)
 
 
+def read_closures_csv(path: str | Path) -> list[Closure]:
+    """Read back a closures CSV (`write_closures`); ValueError naming the file and the line."""
+    import csv
+
+    path = Path(path)
+    closures = []
+    with path.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        for line, row in enumerate(reader, start=2):
+            try:
+                pose = np.array([float(row[f"t{r}{c}"]) for r in range(4) for c in range(4)])
+                closures.append(Closure(
+                    row["query_sequence"], int(row["query_stamp_ns"]), row["match_sequence"],
+                    int(row["match_stamp_ns"]), float(row["fitness"]), row["verified"] == "1",
+                    pose.reshape(4, 4),
+                ))  # fmt: skip
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"{path}: line {line}: not a closure row ({exc})") from None
+    return closures
+
+
+def read_g2o(
+    path: str | Path,
+) -> tuple[dict[int, np.ndarray], list[tuple[int, int, np.ndarray, np.ndarray]]]:
+    """Read back a g2o file of `write_closures`: ({vertex id: (4, 4) pose}, [(from, to, (4, 4)
+    relative pose, (6, 6) information)]); ValueError naming the file and the line."""
+    from helios_lpr.geometry import pose_from_xyzquat
+
+    path = Path(path)
+    vertices, edges = {}, []
+    upper = np.triu_indices(6)
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split()
+        try:
+            if fields and fields[0] == "VERTEX_SE3:QUAT" and len(fields) == 9:
+                vertices[int(fields[1])] = pose_from_xyzquat(np.array(fields[2:], float))
+            elif fields and fields[0] == "EDGE_SE3:QUAT" and len(fields) == 31:
+                information = np.zeros((6, 6))
+                information[upper] = np.array(fields[10:], float)
+                information = information + np.triu(information, 1).T
+                pose = pose_from_xyzquat(np.array(fields[3:10], float))
+                edges.append((int(fields[1]), int(fields[2]), pose, information))
+            elif fields:
+                raise ValueError(f"{fields[0]} with {len(fields)} fields")
+        except ValueError as exc:
+            message = f"{path}: line {number}: not a g2o SE3 vertex or edge ({exc})"
+            raise ValueError(message) from None
+    for i, j, _, _ in edges:
+        if i not in vertices or j not in vertices:
+            raise ValueError(f"{path}: edge {i} {j} names a vertex the file does not have")
+    return vertices, edges
+
+
 def _write_bag(result: LoopResult, path: Path) -> Path:
     from helios_lpr.io.bag_writer import BagWriter
 
@@ -216,3 +272,68 @@ def plot_closures(result: LoopResult, path: str | Path) -> Path:
         figure.savefig(tmp, dpi=120)
     plt.close(figure)
     return Path(path)
+
+
+def write_loops_report(
+    result: LoopResult,
+    out_dir: str | Path,
+    title: str = "HeLiOS loop closures",
+    notes: dict | None = None,
+    max_rows: int = 500,
+) -> Path:
+    """A self-contained HTML page `out_dir/report.html` (the picture embedded as base64): counts
+    per query sequence, the closure picture (`plot_closures`, also kept as `closures.png`), and the
+    closures themselves (the first `max_rows`, in query order). Returns the page's path."""
+    import html
+    import json
+
+    from helios_lpr.atomic import write_text
+    from helios_lpr.evaluation.report import _CSS, _html_table, _img
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    picture = plot_closures(result, out / "closures.png")
+    scans: dict[str, int] = {}
+    for sequence, _ in result.vertices:
+        scans[sequence] = scans.get(sequence, 0) + 1
+    counts = []
+    for sequence, count in scans.items():
+        mine = [c for c in result.closures if c.query_sequence == sequence]
+        verified = sum(c.verified for c in mine)
+        counts.append([sequence, count, len(mine), verified, len(mine) - verified])
+    verified = sum(c.verified for c in result.closures)
+    counts.append(["all", len(result.vertices), len(result.closures), verified,
+                   len(result.closures) - verified])  # fmt: skip
+    rows = [
+        [c.query_sequence, c.query_stamp_ns, c.match_sequence, c.match_stamp_ns,
+         f"{c.fitness:.3f}", "verified" if c.verified else "rejected",
+         f"{float(np.linalg.norm(c.relative_pose[:3, 3])):.2f}"]
+        for c in result.closures[:max_rows]
+    ]  # fmt: skip
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+        f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
+        "<h2>Counts</h2>",
+        _html_table(["query sequence", "scans", "closures", "verified", "rejected"], counts),
+        "<h2>Trajectories and closure edges: verified (green), rejected (red)</h2>",
+        _img(picture),
+        f"<h2>Closures ({len(result.closures)}"
+        + (f", the first {max_rows} shown" if len(result.closures) > max_rows else "")
+        + ")</h2>",
+        _html_table(
+            [
+                "query",
+                "query stamp ns",
+                "match",
+                "match stamp ns",
+                "fitness",
+                "",
+                "|t| m (T_match_query)",
+            ],
+            rows,
+        ),  # fmt: skip
+    ]
+    if notes:
+        parts.append("<h2>Notes</h2><pre>" + html.escape(json.dumps(notes, indent=1)) + "</pre>")
+    parts.append("</body></html>")
+    return write_text(out / "report.html", "\n".join(parts) + "\n")
