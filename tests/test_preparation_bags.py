@@ -172,8 +172,12 @@ def test_kiss_icp_odometry_gives_poses_when_the_bag_has_none(tmp_path):
     from helios_lpr.simulation import simulate
     from helios_lpr.simulation.presets import DatasetSpec, PlaceSpec
 
-    spec = DatasetSpec("odometry", (PlaceSpec("test", "Yard", "town", 1, 20.0, 110.0),),
-                       sensors=("Velodyne",), keyframe_m=0.05)  # fmt: skip (every 10 Hz frame)
+    spec = DatasetSpec(
+        "odometry",
+        (PlaceSpec("test", "Yard", "town", 1, 20.0, 110.0),),
+        sensors=("Velodyne",),
+        keyframe_m=0.05,
+    )  # fmt: skip (every 10 Hz frame)
     root = simulate(spec, tmp_path / "sim", progress=False, write_raw=True)
     bag = tmp_path / "Yard01.mcap"
     write_raw_sequence_bag(root / "raw" / "Yard01", bag, "mcap")
@@ -292,3 +296,58 @@ def test_firing_times_in_another_unit_are_refused_not_undistorted(tmp_path):
     _velodyne_bag(bag, edit=milliseconds)
     _assert_refused(_cli(bag, tmp_path / "out"), tmp_path / "out", "beyond one sweep")
     assert _cli(bag, tmp_path / "out", "--no-undistort").exit_code == 0
+
+
+# ------------------------------------------------------------------- evaluate: bag == raw tree
+@pytest.fixture(scope="module")
+def two_session_raw(tmp_path_factory):
+    """Two 20 m sessions of one place with all four HeLiPR sensors (`simulate --raw`)."""
+    from helios_lpr.simulation import simulate
+    from helios_lpr.simulation.presets import DatasetSpec, PlaceSpec
+
+    spec = DatasetSpec(
+        "two",
+        (PlaceSpec("test", "Town", "town", 2, 20.0, 110.0),),
+        sensors=("Aeva", "Avia", "Ouster", "Velodyne"),
+    )
+    root = simulate(spec, tmp_path_factory.mktemp("sim2"), progress=False, write_raw=True)
+    return root / "raw"
+
+
+def _evaluate(root) -> dict:
+    import json
+
+    overlap = root / "overlap_Town.npz"
+    for arguments in (
+        ["overlap", str(root), "--place", "Town", "--out", str(overlap)],
+        ["evaluate", str(root), "--place", "Town", "--overlap", str(overlap), "--method", "solid",
+         "--json", str(root / "solid.json")],
+    ):  # fmt: skip
+        result = CliRunner().invoke(app, arguments)
+        assert result.exit_code == 0, result.output
+    return json.loads((root / "solid.json").read_text())
+
+
+@pytest.mark.slow
+def test_evaluate_gives_identical_tables_on_bag_and_raw_tree_prepared_folders(
+    two_session_raw, tmp_path
+):
+    # Ouster original layout, Livox CustomMsg, Aeva File Player layout, Velodyne XYZIRT, /tf
+    prepare(two_session_raw, tmp_path / "from_raw", progress=False)
+    reference = _evaluate(tmp_path / "from_raw")
+    cells = [v for widths in reference["table"].values() for v in widths.values() if v]
+    assert cells, "Table I cells: session 01 of Ouster and Aeva as databases, session 02 queries"
+    for storage, suffix in (("mcap", ".mcap"), ("ros1", ".bag")):
+        bags = [write_raw_sequence_bag(two_session_raw / s, tmp_path / storage / f"{s}{suffix}",
+                                       storage) for s in ("Town01", "Town02")]  # fmt: skip
+        out = tmp_path / f"from_{storage}"
+        result = CliRunner().invoke(
+            app, ["prepare", *map(str, bags), "--out", str(out), "--no-progress"]
+        )
+        assert result.exit_code == 0, result.output
+        assert sorted(s.name for s in list_sequences(out)) == sorted(
+            s.name for s in list_sequences(tmp_path / "from_raw"))  # fmt: skip
+        evaluated = _evaluate(out)
+        assert evaluated["table"] == reference["table"], storage
+        assert evaluated["pairs"] == reference["pairs"], storage
+    print({s: {w: v[:5] for w, v in widths.items()} for s, widths in reference["table"].items()})
