@@ -41,6 +41,7 @@ float64[36] covariance
 """
 LOOPCLOSE, REJECTED_LOOPCLOSE = 1, 3
 LIO_SAM_TOPIC = "/lio_loop/loop_closure_detection"
+TRACK_GAP_NS = 60_000_000_000  # a pause this long between two scans breaks the drawn track
 TRACK_COLORS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:gray", "tab:cyan")
 
 
@@ -249,14 +250,19 @@ def plot_closures(result: LoopResult, path: str | Path) -> Path:
 
     positions = {key: pose[:2, 3] for key, (_, pose) in result.vertices.items() if pose is not None}
     figure, axes = plt.subplots(figsize=(7, 7))
-    by_sequence: dict[str, list[np.ndarray]] = {}
-    for (sequence, _), xy in positions.items():
-        by_sequence.setdefault(sequence, []).append(xy)
-    for index, (sequence, xys) in enumerate(by_sequence.items()):
-        track = np.stack(xys)
+    by_sequence: dict[str, list[tuple[int, np.ndarray]]] = {}
+    for (sequence, stamp_ns), xy in positions.items():
+        by_sequence.setdefault(sequence, []).append((stamp_ns, xy))
+    for index, (sequence, items) in enumerate(by_sequence.items()):
+        items.sort(key=lambda item: item[0])
+        stamps = np.array([stamp for stamp, _ in items], np.int64)
+        track = np.stack([xy for _, xy in items])
         color = TRACK_COLORS[index % len(TRACK_COLORS)]  # never the edges' green or red
-        axes.plot(track[:, 0], track[:, 1], ".-", color=color, markersize=2, linewidth=0.8,
-                  label=sequence)  # fmt: skip
+        # a recording of several sessions (one bag): no line across the pauses between them
+        cuts = np.flatnonzero(np.diff(stamps) > TRACK_GAP_NS) + 1
+        for part, piece in enumerate(np.split(track, cuts)):
+            axes.plot(piece[:, 0], piece[:, 1], ".-", color=color, markersize=2, linewidth=0.8,
+                      label=sequence if part == 0 else None)  # fmt: skip
     for closure in result.closures:
         a = positions.get((closure.query_sequence, closure.query_stamp_ns))
         b = positions.get((closure.match_sequence, closure.match_stamp_ns))
