@@ -42,13 +42,15 @@ def loops_cmd(
 
     Outputs: CSV (query/match sequence and stamp ns, fitness, verified, 4x4 T_match_query), g2o
     (VERTEX_SE3:QUAT + EDGE_SE3:QUAT of the verified), a bag of pose_graph_tools_msgs/PoseGraphEdge
-    on /loop_closures plus LIO-SAM's [t_cur, t_prev] on /lio_loop/loop_closure_detection.
+    on /loop_closures plus LIO-SAM's \\[t_cur, t_prev] on /lio_loop/loop_closure_detection.
     --plot: PNG, verified edges green, rejected red; --report DIR: DIR/report.html with that
     picture embedded (one self-contained file), the counts and the closure list.
 
     Examples:\n
       helios loops Yard01.mcap Yard02.mcap --db yard.sqlite --method solid --out closures.csv
       --out closures.g2o --out closures.mcap --plot closures.png --report reports/yard\n
+      helios loops Yard01.mcap --db yard.sqlite --method solid --out closures.csv --report r
+      (several sessions recorded one after another in one bag)\n
       helios loops data/robot/Yard01-Ouster --db yard.sqlite --out loops.csv
     """
     from tqdm import tqdm
