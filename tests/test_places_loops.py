@@ -185,6 +185,14 @@ def test_closures_written_as_csv_and_g2o_load_back(tmp_path):
     assert len(vertices) == 10 and [(i, j) for i, j, _, _ in edges] == [(1, 6)]
     np.testing.assert_allclose(vertices[6][:3, 3], [10.0, 5.0, 0.0])
     np.testing.assert_allclose(edges[0][3], np.diag([80.0] * 3 + [320.0] * 3))
+    # a scan without a pose (a folder without poses.csv) still has its vertex: no edge dangles
+    unposed = LoopResult(result.closures, {k: (v, None if v == 1 else pose)
+                                           for k, (v, pose) in result.vertices.items()})
+    text = write_closures(unposed, tmp_path / "u.g2o").read_text()
+    assert text.startswith("# 1 vertices without a pose (identity initial estimate): 1\n")
+    vertices, edges = read_g2o(tmp_path / "u.g2o")
+    assert len(vertices) == 10 and len(edges) == 1
+    np.testing.assert_array_equal(vertices[1], np.eye(4))
     (tmp_path / "bad.g2o").write_text("VERTEX_SE3:QUAT 0 1 2\n")
     with pytest.raises(ValueError, match="bad.g2o: line 1: not a g2o SE3 vertex"):
         read_g2o(tmp_path / "bad.g2o")

@@ -6,8 +6,9 @@ left out), then is added to it. The best candidate is a closure, verified when i
 Outputs, by file suffix (`write_closures`):
 - `.csv`: query and match sequence and stamp (ns), fitness, verified, the 4x4 relative pose
   `T_match_query` row-major (maps query-frame points into the match's sensor frame);
-- `.g2o`: `VERTEX_SE3:QUAT` for every scan with a pose, `EDGE_SE3:QUAT match query` (the query's
-  pose in the match's frame) with the information matrix scaled by the fitness; verified only;
+- `.g2o`: `VERTEX_SE3:QUAT` for every scan (identity, listed in a leading `#` comment, for a scan
+  without a pose), `EDGE_SE3:QUAT match query` (the query's pose in the match's frame) with the
+  information matrix scaled by the fitness; verified only;
 - `.mcap`, `.db3` (a ROS 2 bag folder) or `.bag` (ROS 1): `pose_graph_tools_msgs/PoseGraphEdge` on
   `/loop_closures` (type LOOPCLOSE or REJECTED_LOOPCLOSE; keys = vertex ids of the g2o file),
   registered from its .msg text, and LIO-SAM's `std_msgs/Float64MultiArray` `[t_cur, t_prev]` (s)
@@ -134,10 +135,14 @@ def _xyzquat(pose: np.ndarray) -> str:
 
 
 def _write_g2o(result: LoopResult) -> str:
-    lines = []
+    lines, unknown = [], []
     for (_, _), (vertex, pose) in result.vertices.items():
-        if pose is not None:
-            lines.append(f"VERTEX_SE3:QUAT {vertex} {_xyzquat(pose)}")
+        if pose is None:  # every edge must name a vertex: identity, flagged, for a scan without
+            unknown.append(vertex)  # a pose (the robot's own graph holds the real estimate)
+        lines.append(f"VERTEX_SE3:QUAT {vertex} {_xyzquat(np.eye(4) if pose is None else pose)}")
+    if unknown:
+        lines.insert(0, f"# {len(unknown)} vertices without a pose (identity initial estimate): "
+                     + " ".join(map(str, unknown)))
     for c in result.closures:
         if not c.verified:
             continue
@@ -188,6 +193,8 @@ def read_g2o(
     upper = np.triu_indices(6)
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         fields = line.split()
+        if fields and fields[0].startswith("#"):  # a comment, as g2o's own reader skips it
+            continue
         try:
             if fields and fields[0] == "VERTEX_SE3:QUAT" and len(fields) == 9:
                 vertices[int(fields[1])] = pose_from_xyzquat(np.array(fields[2:], float))
