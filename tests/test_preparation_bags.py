@@ -20,19 +20,23 @@ from helios_lpr.preparation.bags import discover_bags, prepare_bags  # noqa: E40
 FRAME_NS = 100_000_000
 
 
-@pytest.fixture(scope="module")
-def simulated_raw(tmp_path_factory):
-    """A 12 m simulated drive with all four HeLiPR sensors in the raw layouts (`simulate --raw`)."""
+def _simulate_raw(folder, sessions: int, route_m: float):
+    """`simulate --raw` of one Town place with all four HeLiPR sensors: the raw/ tree."""
     from helios_lpr.simulation import simulate
     from helios_lpr.simulation.presets import DatasetSpec, PlaceSpec
 
     spec = DatasetSpec(
         "mini",
-        (PlaceSpec("test", "Town", "town", 1, 12.0, 110.0),),
+        (PlaceSpec("test", "Town", "town", sessions, route_m, 110.0),),
         sensors=("Aeva", "Avia", "Ouster", "Velodyne"),
     )
-    root = simulate(spec, tmp_path_factory.mktemp("sim"), progress=False, write_raw=True)
-    return root / "raw"
+    return simulate(spec, folder, progress=False, write_raw=True) / "raw"
+
+
+@pytest.fixture(scope="module")
+def simulated_raw(tmp_path_factory):
+    """A 12 m simulated drive with all four HeLiPR sensors in the raw layouts (`simulate --raw`)."""
+    return _simulate_raw(tmp_path_factory.mktemp("sim"), 1, 12.0)
 
 
 def _scans(folder) -> dict[str, tuple[np.ndarray, list[np.ndarray]]]:
@@ -302,16 +306,7 @@ def test_firing_times_in_another_unit_are_refused_not_undistorted(tmp_path):
 @pytest.fixture(scope="module")
 def two_session_raw(tmp_path_factory):
     """Two 20 m sessions of one place with all four HeLiPR sensors (`simulate --raw`)."""
-    from helios_lpr.simulation import simulate
-    from helios_lpr.simulation.presets import DatasetSpec, PlaceSpec
-
-    spec = DatasetSpec(
-        "two",
-        (PlaceSpec("test", "Town", "town", 2, 20.0, 110.0),),
-        sensors=("Aeva", "Avia", "Ouster", "Velodyne"),
-    )
-    root = simulate(spec, tmp_path_factory.mktemp("sim2"), progress=False, write_raw=True)
-    return root / "raw"
+    return _simulate_raw(tmp_path_factory.mktemp("sim2"), 2, 20.0)
 
 
 def _evaluate(root) -> dict:
