@@ -38,14 +38,15 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def card_facts(check: Path, data: Path, model: str, weights_file: Path) -> str:
+def card_facts(check: Path, data: Path, model: str, weights_file: Path, checkpoint: str = "best",
+               summary_file: Path | None = None) -> str:
     """The model card's measured part, as markdown."""
     from helios_lpr.config import load_config
 
     run = check / "run"
     config = load_config(run / "config.yaml")
     manifest = json.loads((data / "dataset.json").read_text())
-    summary = json.loads((check / "summary.json").read_text())
+    summary = json.loads((summary_file or check / "summary.json").read_text())
     with (run / "metrics.csv").open() as handle:
         epochs = list(csv.DictReader(handle))
     with (run / "steps.csv").open() as handle:
@@ -74,7 +75,8 @@ def card_facts(check: Path, data: Path, model: str, weights_file: Path) -> str:
         f"budget {t.max_minutes} min, augmentation {'on' if t.augment else 'off'}, "
         f"training seed {t.seed}.",
         f"- Ran {steps} steps; best validation AR@1 {float(best['val_ar1']):.3f} at epoch "
-        f"{best['epoch']} (shipped){start}.",
+        f"{best['epoch']}{' (shipped)' if checkpoint == 'best' else ''}{start}"
+        + ("." if checkpoint == "best" else f"; shipped: the last checkpoint (step {steps})."),
         f"- Wall time {summary['run']['train_wall_s'] / 60:.1f} min, CPU time "
         f"{summary['run']['train_cpu_s'] / 60:.1f} min, {summary['run']['threads']} torch "
         f"thread(s), on {cpu_name()} ({platform.machine()}).",
@@ -84,17 +86,25 @@ def card_facts(check: Path, data: Path, model: str, weights_file: Path) -> str:
             f"{r['epoch']}: {float(r['val_ar1']):.3f}" for r in epochs if r.get("val_ar1")
         ),
         "",
-        "Held-out test worlds (mean AR@1 over the Table I cells; never trained or tuned on):",
+        "Test worlds (mean AR@1 over the Table I cells; held out, never trained or tuned on, "
+        "except the training place's row):",
         "",
     ]
-    methods = [m for m in summary if m != "run"]
+    # the methods' rows (summary also holds "run" and, with a training place, its name)
+    methods = [m for m, v in summary.items() if m != "run" and isinstance(v, dict)]
     keys = [k for k in summary[methods[0]] if k.endswith("ar1")]
     lines.append("| measure | " + " | ".join(methods) + " |")
     lines.append("|---" * (1 + len(methods)) + "|")
     for key in keys:
         cells = [summary[m].get(key) for m in methods]
+        label = key
+        if key == "train_place_mean_ar1":  # not held out: say which training place, which scans
+            label = (f"{key} ({summary['train_place']}, a training place, every "
+                     f"{t.train_place_stride}th scan)")
+        elif key.startswith("train_place"):
+            label = f"{key} ({summary['train_place']}, a training place)"
         lines.append(
-            f"| {key} | " + " | ".join("-" if c is None else f"{c:.3f}" for c in cells) + " |"
+            f"| {label} | " + " | ".join("-" if c is None else f"{c:.3f}" for c in cells) + " |"
         )
     lines += ["", f"![curves](../../../docs/img/{model}-simhelipr_curves.png)", ""]
     return "\n".join(lines)
@@ -108,6 +118,11 @@ def main() -> None:
     parser.add_argument("--data", type=Path, required=True, help="the run's training data root")
     parser.add_argument("--model", default="helios-s")
     parser.add_argument("--notes", type=Path, help="markdown appended to the card")
+    parser.add_argument("--checkpoint", choices=("best", "last"), default="best",
+                        help="ship the run's best-validation or its last checkpoint")
+    parser.add_argument("--summary", type=Path,
+                        help="the results table of the shipped checkpoint (default: CHECK/summary."
+                        "json, which learning_check.py writes for the best checkpoint)")
     args = parser.parse_args()
 
     from helios_lpr.model.registry import build_model
@@ -116,11 +131,14 @@ def main() -> None:
 
     out = shipped_weights_path(args.model)
     out.parent.mkdir(parents=True, exist_ok=True)
-    export_weights(args.check / "run" / "best.safetensors", out)
+    if args.checkpoint == "last" and args.summary is None:
+        parser.error("--checkpoint last needs --summary (CHECK/summary.json is the best "
+                     "checkpoint's)")
+    export_weights(args.check / "run" / f"{args.checkpoint}.safetensors", out)
     build_model(args.model, weights="simhelipr")  # the shipped file loads into the model
     curves = REPO / "docs" / "img" / f"{args.model}-simhelipr_curves.png"
     shutil.copyfile(args.check / "curves.png", curves)
-    card = card_facts(args.check, args.data, args.model, out)
+    card = card_facts(args.check, args.data, args.model, out, args.checkpoint, args.summary)
     if args.notes is not None:
         card += "\n" + args.notes.read_text()
     out.with_suffix(".md").write_text(card)
