@@ -15,7 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from helios_lpr.deploy.layout import LEVELS, MAPS_LAYOUT, TOP_DOWN, input_names
+from helios_lpr.deploy.layout import input_names
+from helios_lpr.deploy.numpy_maps import LEVELS, MAPS_LAYOUT, TOP_DOWN
 from helios_lpr.model.attention import LocalSphericalAttention, RelativePositionTables
 from helios_lpr.model.backbone import ResidualBlock, SparseAttention
 from helios_lpr.model.segment import Segments

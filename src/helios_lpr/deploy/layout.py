@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from helios_lpr.deploy.numpy_maps import LEVELS, MAPS_LAYOUT, TOP_DOWN  # noqa: F401
+from helios_lpr.deploy.numpy_maps import LEVELS, TOP_DOWN
 from helios_lpr.model.maps import Maps
 from helios_lpr.model.windows import WindowPlan
 

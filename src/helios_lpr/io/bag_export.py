@@ -193,6 +193,7 @@ def write_raw_sessions_bag(
     frame). The sessions must follow each other in time (each starts after the previous one's last
     stamp; the simulator's sessions are a day apart); ValueError naming the session otherwise."""
     from helios_lpr.io.bag_writer import BagWriter
+    from helios_lpr.io.records import load_records
 
     layouts = {**DEFAULT_LAYOUTS, **(layouts or {})}
     if not sequences:
@@ -217,7 +218,7 @@ def write_raw_sessions_bag(
                 bag.tf(stamp, "map", payload[0], payload[1])
                 continue
             name, frame, path, fmt = payload
-            records = _load_records(path, fmt)
+            records = load_records(path, fmt)  # one scan in memory at a time
             _write_cloud(bag, f"/{name.lower()}/points", stamp, frame, records, fmt, layouts[name])
     return Path(out)
 
@@ -244,12 +245,6 @@ def _session_events(
             fmt = resolve_format(path, name.lower())  # concrete: aeva25 or aeva29 for Aeva
             events.append((name_stamp_ns(path), 1, "cloud", (name, frame, path, fmt)))
     return events
-
-
-def _load_records(path: Path, fmt: str) -> np.ndarray:
-    from helios_lpr.io.records import load_records
-
-    return load_records(path, fmt)
 
 
 def _write_cloud(bag, topic: str, stamp: int, frame: str, records, fmt: str, layout: str) -> None:
