@@ -264,7 +264,8 @@ def _savefig(fig, path: Path) -> None:
 # HTML
 
 
-def _html_table(header: list[str], rows: list[list[Any]]) -> str:
+def html_table(header: list[str], rows: list[list[Any]]) -> str:
+    """An escaped HTML table (the reports of evaluate and loops share it)."""
     head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
     body = "".join(
         "<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows
@@ -272,7 +273,8 @@ def _html_table(header: list[str], rows: list[list[Any]]) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def _img(path: Path | None) -> str:
+def html_img(path: Path | None) -> str:
+    """A PNG embedded as a data URL, so the report is one self-contained file."""
     if path is None:
         return ""
     data = base64.b64encode(path.read_bytes()).decode("ascii")
@@ -301,7 +303,7 @@ def _runtime_rows(runtime: Mapping[str, Any]) -> list[list[str]]:
     return rows
 
 
-_CSS = (
+REPORT_CSS = (
     "body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;"
     "margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:center}"
     "img{max-width:100%}"
@@ -384,20 +386,20 @@ def _render_html(methods, maps, files, metrics, runtime, extra, title, figures=(
                 )
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-        f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
+        f"<style>{REPORT_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
         "<h2>AR@1 / AR@5 (Table I layout; N = Aeva + Avia queries, W = Ouster + Velodyne)</h2>",
-        _html_table(header, rows),
+        html_table(header, rows),
         *(
             f"<p style='color:#b00;font-weight:bold'>{html.escape(note)}</p>"
             for note in below_reference_notes(methods)
         ),
         "<h2>F1max (top-1 distance threshold, queries of each cell pooled)</h2>",
-        _html_table(["Method", "Group", "DB", "Narrow", "Wide"], f1_rows),
+        html_table(["Method", "Group", "DB", "Narrow", "Wide"], f1_rows),
     ]
     if runtime:
         parts += [
             "<h2>Runtime per scan (Table V split)</h2>",
-            _html_table(
+            html_table(
                 [
                     "Method",
                     "inference incl. preprocessing [ms] (median after warm-up)",
@@ -412,14 +414,14 @@ def _render_html(methods, maps, files, metrics, runtime, extra, title, figures=(
         ]
     parts += [
         "<h2>Recall@N</h2>",
-        _img(files["recall"]),
+        html_img(files["recall"]),
         "<h2>Precision-recall</h2>",
-        _img(files["pr"]),
+        html_img(files["pr"]),
     ]
     for name, path in maps:
-        parts += [f"<h2>Top-1 retrievals on the map: {html.escape(name)}</h2>", _img(path)]
+        parts += [f"<h2>Top-1 retrievals on the map: {html.escape(name)}</h2>", html_img(path)]
     for heading, path in figures:
-        parts += [f"<h2>{html.escape(heading)}</h2>", _img(path)]
+        parts += [f"<h2>{html.escape(heading)}</h2>", html_img(path)]
     if extra:
         parts += [
             "<h2>Notes</h2><pre>"

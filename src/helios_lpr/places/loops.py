@@ -301,7 +301,7 @@ def write_loops_report(
     import json
 
     from helios_lpr.atomic import write_text
-    from helios_lpr.evaluation.report import _CSS, _html_table, _img
+    from helios_lpr.evaluation.report import REPORT_CSS, html_img, html_table
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -325,15 +325,15 @@ def write_loops_report(
     ]  # fmt: skip
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-        f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
+        f"<style>{REPORT_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
         "<h2>Counts</h2>",
-        _html_table(["query sequence", "scans", "closures", "verified", "rejected"], counts),
+        html_table(["query sequence", "scans", "closures", "verified", "rejected"], counts),
         "<h2>Trajectories and closure edges: verified (green), rejected (red)</h2>",
-        _img(picture),
+        html_img(picture),
         f"<h2>Closures ({len(result.closures)}"
         + (f", the first {max_rows} shown" if len(result.closures) > max_rows else "")
         + ")</h2>",
-        _html_table(
+        html_table(
             [
                 "query",
                 "query stamp ns",
