@@ -15,8 +15,8 @@ git -C "$repo" archive "$rev" src | tar -x -C "$base"
 options=(--threads 1 --skip-naive --repeats 5 --clock cpu "$@")
 for i in $(seq "$rounds"); do
   echo "== round $i $rev"
-  PYTHONPATH="$base/src" "$python" "$repo/benchmarks/inference.py" "${options[@]}" | grep "ms/scan"
+  PYTHONPATH="$base/src" "$python" "$repo/benchmarks/inference.py" "${options[@]}" | grep -E "ms/scan|allocator"
   echo "== round $i this checkout"
   PYTHONPATH="$repo/src" "$python" "$repo/benchmarks/inference.py" "${options[@]}" --maps \
-    | grep -E "ms/scan|build_maps"
+    | grep -E "ms/scan|build_maps|allocator"
 done

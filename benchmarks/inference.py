@@ -225,6 +225,18 @@ def stage_shares(model, scans, sync, clock=time.perf_counter) -> dict[str, float
     return {name: timer.totals[name] / total for name in kinds}
 
 
+def apply_allocator(choice: str) -> str:
+    """Tune glibc's allocator as ``helios`` does, unless ``choice`` is "system" or the code
+    measured predates ``helios_lpr.allocator`` -> which one runs."""
+    if choice == "system":
+        return "system"
+    try:
+        from helios_lpr.allocator import keep_freed_memory
+    except ImportError:
+        return "system (this code has no helios_lpr.allocator)"
+    return "tuned" if keep_freed_memory() else "system (not glibc, or HELIOS_MALLOC=system)"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -245,7 +257,15 @@ def main() -> None:
         help="wall clock, or process CPU time (robust on an oversubscribed machine; = wall on an "
         "idle one with 1 thread, the sum over threads with more)",
     )
+    parser.add_argument(
+        "--malloc",
+        choices=["tuned", "system"],
+        default="tuned",
+        help="tuned: helios_lpr.allocator.keep_freed_memory() as the helios command does (where "
+        "the code measured has it); system: glibc's defaults",
+    )
     args = parser.parse_args()
+    allocator = apply_allocator(args.malloc)
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -255,7 +275,7 @@ def main() -> None:
     scans = [s.to(device) for s in scans]
     print(
         f"device {device}, threads {torch.get_num_threads()}, clock {args.clock}, "
-        f"scans: {', '.join(names)}"
+        f"allocator {allocator}, scans: {', '.join(names)}"
     )
     voxels = []
     for s in scans:

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from helios_lpr.allocator import keep_freed_memory  # noqa: E402
 from helios_lpr.deploy import export_model  # noqa: E402
 from helios_lpr.deploy.layout import input_names, maps_arrays  # noqa: E402
 from helios_lpr.model import build_model  # noqa: E402
@@ -78,6 +79,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--models", nargs="+", default=["helios-s", "helios"])
     args = parser.parse_args()
+    keep_freed_memory()  # as the helios command does
     scans, names = load_scans(np.random.default_rng(0))
     print(f"scans: {', '.join(names)}")
     with tempfile.TemporaryDirectory() as tmp:

@@ -89,6 +89,12 @@ def serve(args: argparse.Namespace) -> None:
     from helios_lpr.training.multistage import multistage_step
 
     torch.set_num_threads(args.threads)
+    try:  # as the helios command does; code before helios_lpr.allocator keeps glibc's defaults
+        from helios_lpr.allocator import keep_freed_memory
+
+        keep_freed_memory()
+    except ImportError:
+        pass
     world, rank = int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
     if world > 1:
         import torch.distributed as dist

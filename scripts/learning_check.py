@@ -52,6 +52,9 @@ def main() -> None:
     parser.add_argument("--train-place-stride", type=int, default=1,
                         help="evaluate every n-th scan of each of its folders (a fixed subsample)")
     args = parser.parse_args()
+    from helios_lpr.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as the helios command does
     names = [d.name for d in args.extra_test]
     if len(set(names)) < len(names):  # the descriptor caches are keyed by the folder name
         parser.error(f"--extra-test folders need distinct names, got {names}")

@@ -23,6 +23,9 @@ def _root(
     ),
 ) -> None:
     """HeLiOS heterogeneous LiDAR place recognition."""
+    from helios_lpr.allocator import keep_freed_memory
+
+    keep_freed_memory()  # freed buffers stay in the process: fewer page faults per scan
 
 
 @app.command("dump-config")
