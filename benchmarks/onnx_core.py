@@ -72,6 +72,25 @@ def time_model(name: str, scans, threads: int, repeats: int, folder: Path) -> di
     return result
 
 
+def table_fill(name: str, scans) -> str:
+    """Share of real entries in each neighbour table of layout v1 (the dense core multiplies every
+    entry, eager's grouped path the real ones only), min-max over the scans."""
+    model = build_model(name).eval()
+    fills: dict[str, list[float]] = {}
+    with torch.inference_mode():
+        for s in scans:
+            arrays = maps_arrays(model.build_maps([s]))
+            # "absent" is the row count of the table's input list (layout v1)
+            inputs = {"stem": arrays["voxel_feats"].shape[0]}
+            for lv in range(4):
+                finer = arrays["voxel_feats"] if lv == 0 else arrays[f"subm{lv - 1}"]
+                inputs[f"subm{lv}"] = arrays[f"subm{lv}"].shape[0]
+                inputs[f"down{lv}"] = finer.shape[0]
+            for key, n_in in inputs.items():
+                fills.setdefault(key, []).append(float((arrays[key] < n_in).mean()))
+    return ", ".join(f"{k} {min(v):.2f}-{max(v):.2f}" for k, v in fills.items())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -82,6 +101,8 @@ def main() -> None:
     keep_freed_memory()  # as the helios command does
     scans, names = load_scans(np.random.default_rng(0))
     print(f"scans: {', '.join(names)}")
+    for name in args.models:
+        print(f"{name:9s} table fill (real entries / slots): {table_fill(name, scans)}")
     with tempfile.TemporaryDirectory() as tmp:
         for threads in args.threads:
             for name in args.models:
