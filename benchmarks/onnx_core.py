@@ -38,6 +38,9 @@ def time_model(name: str, scans, threads: int, repeats: int, folder: Path) -> di
         export_model(model, name, {}, core)
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
+    # spinning workers would slow the eager torch runs interleaved with onnxruntime's 3-4x on two
+    # cores (docs/EXPORT.md); OnnxDescriber keeps onnxruntime's default, which is faster there
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     session = ort.InferenceSession(str(core), options, ["CPUExecutionProvider"])
     torch.set_num_threads(threads)
     times: dict[str, list[float]] = {"eager": [], "eager maps+compute": [], "eager compute": [],

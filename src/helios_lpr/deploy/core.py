@@ -22,10 +22,20 @@ from helios_lpr.model.backbone import ResidualBlock, SparseAttention
 from helios_lpr.model.segment import Segments
 
 
+def _rows(table: Tensor, index: Tensor) -> Tensor:
+    """table[index] for an integer index tensor of any shape -> (*index.shape, *table.shape[1:]).
+
+    A flat index_select exports as ONNX Gather; ``table[index]`` exports as GatherND, which
+    onnxruntime runs several times slower on CPU (23 % of the core's kernel time, measured).
+    """
+    flat = table.reshape(table.shape[0], -1).index_select(0, index.reshape(-1))
+    return flat.reshape(*index.shape, *table.shape[1:])
+
+
 def _conv(feats: Tensor, weight: Tensor, nbr: Tensor) -> Tensor:
     """(N_in, C_in), (K, C_in, C_out), (N_out, K) rows (N_in = none) -> (N_out, C_out)."""
     padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])])  # zero row for absent ones
-    cols = padded[nbr].reshape(nbr.shape[0], -1)  # (N_out, K C_in)
+    cols = _rows(padded, nbr).reshape(nbr.shape[0], -1)  # (N_out, K C_in)
     return cols @ weight.reshape(-1, weight.shape[2])
 
 
@@ -41,18 +51,25 @@ def _branch(
     n, h, _ = q.shape
     s = keys.shape[1]
     tq, tk, tv = (tables.flat(t) for t in (tables.query, tables.key, tables.value))  # (3L, h, d)
-    kk, vv = k[keys], v[keys]  # (N, S, h, d)
-    score = torch.einsum("nhd,nshd->nsh", q, kk)
+    kk, vv = _rows(k, keys), _rows(v, keys)  # (N, S, h, d)
+    # products as MatMul / Mul + ReduceSum rather than Einsum: onnxruntime's CPU Einsum cost 20 %
+    # of the core's kernel time (measured)
+    score = (kk * q[:, None]).sum(-1)  # (N, S, h)
     flat_rows = rows.reshape(n, 1, s * 3).expand(n, h, s * 3)
-    q_table = torch.einsum("nhd,lhd->nhl", q, tq)  # (N, h, 3L)
+    q_table = _per_head(q, tq)  # (N, h, 3L)
     bias_q = q_table.gather(2, flat_rows).reshape(n, h, s, 3).sum(-1).transpose(1, 2)  # (N,S,h)
-    k_table = torch.einsum("nhd,lhd->nhl", k, tk)[keys]  # (N, S, h, 3L)
+    k_table = _rows(_per_head(k, tk), keys)  # (N, S, h, 3L)
     key_rows = rows[:, :, None, :].expand(n, s, h, 3)
     bias_k = k_table.gather(3, key_rows).sum(-1)  # (N, S, h)
     score = (score + bias_q + bias_k).masked_fill(~mask[:, :, None], -torch.inf)
     p = torch.softmax(score, dim=1)  # over the S keys
-    values = vv + tv[rows].sum(2)  # (N, S, h, d): v_j + sum_a Tv[r_a(i, j), a]
-    return torch.einsum("nsh,nshd->nhd", p, values)
+    values = vv + _rows(tv, rows).sum(2)  # (N, S, h, d): v_j + sum_a Tv[r_a(i, j), a]
+    return (p[..., None] * values).sum(1)  # (N, h, d)
+
+
+def _per_head(x: Tensor, table: Tensor) -> Tensor:
+    """(N, h, d) features, (L, h, d) table -> (N, h, L) products x_i . T[l] per head."""
+    return torch.matmul(x.transpose(0, 1), table.permute(1, 2, 0)).transpose(0, 1)
 
 
 def _attention(module: LocalSphericalAttention, x: Tensor, level_maps: tuple) -> Tensor:
