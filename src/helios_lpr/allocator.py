@@ -31,14 +31,12 @@ TRIM_THRESHOLD_BYTES = 1 << 30
 _applied = False
 
 
-def keep_freed_memory(
-    mmap_threshold_bytes: int = MMAP_THRESHOLD_BYTES,
-    trim_threshold_bytes: int = TRIM_THRESHOLD_BYTES,
-) -> bool:
-    """Raise glibc's mmap and trim thresholds for this process -> True where it took effect.
+def keep_freed_memory() -> bool:
+    """Raise glibc's mmap and trim thresholds for this process to the constants above -> True
+    where it took effect.
 
     Idempotent. False off Linux/glibc, when ``HELIOS_MALLOC=system``, or when glibc refuses a
-    value. The process keeps up to ``trim_threshold_bytes`` of freed heap it would have returned.
+    value. The process keeps up to ``TRIM_THRESHOLD_BYTES`` of freed heap it would have returned.
     """
     global _applied
     if _applied:
@@ -53,8 +51,7 @@ def keep_freed_memory(
     except (OSError, AttributeError):  # musl and others have no mallopt
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    trim = min(int(trim_threshold_bytes), 2**31 - 1)  # mallopt takes an int
-    ok = mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes)) == 1
-    ok = mallopt(_M_TRIM_THRESHOLD, trim) == 1 and ok
+    ok = mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1
+    ok = mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES) == 1 and ok  # both fit mallopt's int
     _applied = ok
     return ok
