@@ -393,3 +393,24 @@ def test_singleton_windows_match_the_softmax_over_one_score_values_and_gradients
     for a, b in zip(results[0][1], results[1][1], strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert not results[0][1][0].any() and results[0][1][2].any()  # q: zero, v: learns
+
+
+@pytest.mark.parametrize("isolated", [False, True])
+def test_inference_shortcut_for_one_token_windows_equals_the_general_path(rng, isolated):
+    # stride 4: the 4 m cubic windows hold one voxel each; isolated voxels (10 deg apart on a
+    # 20 m circle) hold one spherical window each too, so both branches take the shortcut
+    if isolated:
+        azimuth = np.deg2rad(np.arange(0.0, 360.0, 10.0))
+        points = np.stack([20 * np.cos(azimuth), 20 * np.sin(azimuth), 0 * azimuth], axis=1)
+    else:
+        points = rng.normal([14.0, -3.0, 0.5], [2.0, 1.5, 0.7], size=(300, 3))
+    x = sparse(voxel_coords(points, 4), 64, 4)
+    module = LocalSphericalAttention(64, level=1)
+    randomize_tables(module)
+    cubic, spherical = module.plans(x)
+    assert cubic.singletons and spherical.singletons == isolated
+    with torch.enable_grad():
+        general = module(x)  # with gradients on: every branch through window_attention
+    with torch.no_grad():
+        shortcut = module(x)
+    torch.testing.assert_close(shortcut, general.detach(), rtol=1e-6, atol=1e-6)

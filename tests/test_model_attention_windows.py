@@ -155,3 +155,29 @@ def test_linear_key_refuses_coordinates_it_cannot_pack():
     huge = torch.tensor([[0, 0, 0], [2**30, 2**30, 2**30]])
     with pytest.raises(ValueError, match="int64 key"):
         linear_window_key(batch, huge)
+
+
+def _token_rows(plan) -> dict[int, list[list[int]]]:
+    """{token row: its (S, 3) flat RPE rows a L + r} of a plan whose windows hold one token."""
+    return {
+        int(t): plan.rpe_rows[rows.reshape(-1, 3)].tolist()
+        for bucket in plan.buckets
+        for t, rows in zip(bucket.tokens[:, 0], bucket.rpe, strict=True)
+    }
+
+
+@pytest.mark.parametrize("authors_compat", [False, True])
+@pytest.mark.parametrize("stride", [4, 8])
+def test_cubic_windows_no_wider_than_the_stride_hold_one_voxel_without_a_sort(
+    rng, stride, authors_compat
+):
+    xyz = np.unique(rng.integers(-40, 40, size=(600, 3)) * stride, axis=0)
+    coords = torch.from_numpy(np.concatenate([np.zeros((len(xyz), 1), np.int64), xyz], axis=1))
+    fast = CubicWindows(4.0, authors_compat=authors_compat, voxel_stride=stride)
+    general = CubicWindows(4.0, authors_compat=authors_compat)  # sorts the keys
+    plans = [cached_plan({}, coords, w, "pow2", rpe=True) for w in (fast, general)]
+    assert all(p.singletons for p in plans) and plans[1].size_histogram() == {1: len(xyz)}
+    assert torch.equal(plans[0].gather_back, torch.arange(len(xyz)))
+    assert _token_rows(plans[0]) == _token_rows(plans[1])  # rows 23, 47 + 23, 94 + 23
+    wider = CubicWindows(4.0 * stride, voxel_stride=stride).plan(coords, "pow2")
+    assert not wider.singletons  # 4 stride-wide windows hold several voxels

@@ -56,6 +56,14 @@ class RelativePositionTables(nn.Module):
         """(L, 3, h, d) -> (3 L, h, d), row a * L + l, matching the plan's flat RPE rows."""
         return table.transpose(0, 1).reshape(-1, table.shape[2], table.shape[3])
 
+    @staticmethod
+    def used(table: Tensor, plan: WindowPlan) -> Tensor:
+        """(U, h, d): the rows of ``flat(table)`` that ``plan`` uses, gathered without the copy
+        of the transposed table."""
+        return table.reshape(-1, table.shape[2], table.shape[3]).index_select(
+            0, plan.rpe_table_rows
+        )
+
 
 class LocalSphericalAttention(nn.Module):
     """Half cubic, half local spherical window attention over the voxels of one level.
@@ -143,7 +151,7 @@ class LocalSphericalAttention(nn.Module):
 
     def cubic_windows(self, stride: int) -> CubicWindows:
         size = self.cubic_window_units * (stride / 2 if self.cubic_scale_with_stride else 1.0)
-        return CubicWindows(float(size), authors_compat=self.authors_compat)
+        return CubicWindows(float(size), authors_compat=self.authors_compat, voxel_stride=stride)
 
     def extra_repr(self) -> str:
         w = self.spherical_windows
@@ -171,11 +179,14 @@ class LocalSphericalAttention(nn.Module):
             raise ValueError(f"LocalSphericalAttention: expected {self.channels} channels, got {c}")
         if x.coords.shape != (n, 4):
             raise ValueError(f"LocalSphericalAttention: coords {tuple(x.coords.shape)} != ({n}, 4)")
-        qkv = self.qkv(x.feats)  # (N, 3C) under the ambient autocast
         if n == 0:
-            return qkv.new_zeros((0, c), dtype=torch.float32)
+            return self.qkv(x.feats).new_zeros((0, c), dtype=torch.float32)
         cubic_plan, spherical_plan = self.plans(x)
         h = self.cubic_heads
+        singletons = (cubic_plan is None or cubic_plan.singletons, spherical_plan.singletons)
+        if any(singletons) and not torch.is_grad_enabled():
+            return self._singleton_shortcut(x.feats, cubic_plan, spherical_plan)
+        qkv = self.qkv(x.feats)  # (N, 3C) under the ambient autocast
         # fp32 island: scores, softmax, RPE gathers and the output projection.
         with torch.autocast(device_type=x.feats.device.type, enabled=False):
             qkv = qkv.float().reshape(n, 3, -1, self.head_dim)  # (N, 3, heads, d)
@@ -191,6 +202,42 @@ class LocalSphericalAttention(nn.Module):
             out = torch.cat(outputs, dim=1).reshape(n, c)  # (N, C): [cubic heads | spherical heads]
             return F.linear(out, self.proj.weight.float(), self.proj.bias.float())
 
+    def _singleton_shortcut(
+        self, feats: Tensor, cubic_plan: WindowPlan | None, spherical_plan: WindowPlan
+    ) -> Tensor:
+        """Inference when a branch's windows all hold one token (the cubic branch from stride 4
+        on): its output is v + the zero offset's value rows, so its q and k are not projected.
+        Equal to the general path (softmax over one score is 1)."""
+        n, c, d = feats.shape[0], self.channels, self.head_dim
+        weight, bias = self.qkv.weight, self.qkv.bias
+        v = F.linear(feats, weight[2 * c :], bias[2 * c :])  # (N, C) under the ambient autocast
+        h = self.cubic_heads
+        branches = [(slice(h, h + self.spherical_heads), spherical_plan, self.spherical_rpe)]
+        if cubic_plan is not None:
+            branches.insert(0, (slice(0, h), cubic_plan, self.cubic_rpe))
+        qk = {}  # q and k rows of the branches with windows of several tokens: (N, 2 h d)
+        for heads, plan, _ in branches:
+            if not plan.singletons:
+                columns = slice(heads.start * d, heads.stop * d)
+                rows = weight.view(3, c, -1)[:2, columns].reshape(-1, weight.shape[1])
+                qk[heads.start] = F.linear(feats, rows, bias.view(3, c)[:2, columns].reshape(-1))
+        with torch.autocast(device_type=feats.device.type, enabled=False):
+            v = v.float()
+            outputs = []
+            for heads, plan, tables in branches:
+                columns = slice(heads.start * d, heads.stop * d)
+                if plan.singletons:
+                    out = v[:, columns].reshape(n, -1, d)  # (N, h, d)
+                    if tables is not None and tables.value is not None:
+                        out = out + tables.used(tables.value, plan).sum(0)
+                    outputs.append(out)
+                    continue
+                qkv = torch.cat([qk[heads.start].float(), v[:, columns]], dim=1)
+                qkv = qkv.view(n, 3, -1, d)  # (N, 3, h, d): this branch's q, k, v
+                outputs.append(window_attention(qkv, slice(None), self.scale, plan, tables))
+            out = torch.cat(outputs, dim=1).reshape(n, c)  # (N, C): [cubic heads | spherical heads]
+            return F.linear(out, self.proj.weight.float(), self.proj.bias.float())
+
 
 def window_attention(
     qkv: Tensor,
@@ -202,11 +249,10 @@ def window_attention(
     """(N, 3, H, d) fp32 q, k, v of all heads -> (N, h, d) outputs of ``heads`` in their windows."""
     flat = None
     if tables is not None:  # only the rows this plan uses: (U, h, d) each
-        used = plan.rpe_rows
         flat = (
-            tables.flat(tables.query)[used],
-            tables.flat(tables.key)[used],
-            None if tables.value is None else tables.flat(tables.value)[used],
+            tables.used(tables.query, plan),
+            tables.used(tables.key, plan),
+            None if tables.value is None else tables.used(tables.value, plan),
         )
     n, _, _, d = qkv.shape
     # one row gather into window order; index_select on a 2-D view is the fast kernel

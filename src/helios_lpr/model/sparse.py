@@ -42,6 +42,8 @@ ALGORITHMS = ("auto", "gemm", "grouped", "naive")
 # benchmarks/inference.py.
 _AUTO_GEMM_MAX_CHANNELS = 4
 _AUTO_GEMM_MIN_DENSITY = 0.6
+# Not by size: a rule on N_out would pick another algorithm for a scan in another batch, and the
+# two sum in another order (measured: 5e-5 in a descriptor of an untrained HeLiOS-S).
 
 
 @dataclass
@@ -179,8 +181,14 @@ def _dense_grid_neighbours(x: SparseTensor, offsets: torch.Tensor) -> torch.Tens
     local = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]  # (N,)
     step = offsets // x.stride  # (K, 3)
     delta = (step[:, 0] * dims[1] + step[:, 1]) * dims[2] + step[:, 2]  # (K,) linear offsets
-    table = torch.empty((n, offsets.shape[0]), dtype=torch.int64, device=device)
     per_group = max(1, _DENSE_GRID_MAX_CELLS // slab)  # scans per grid
+    if per_group >= x.batch_size:  # one grid for the batch: int32 cells (< 2^23), no row groups
+        linear = (batch * slab + local).to(torch.int32)  # (N,)
+        grid = torch.full((x.batch_size * slab,), n, dtype=torch.int32, device=device)
+        grid[linear] = torch.arange(n, dtype=torch.int32, device=device)
+        query = (linear[:, None] + delta.to(torch.int32)[None, :]).view(-1)
+        return grid.index_select(0, query).view(n, -1).to(torch.int64)
+    table = torch.empty((n, offsets.shape[0]), dtype=torch.int64, device=device)
     for first in range(0, x.batch_size, per_group):
         rows = ((batch >= first) & (batch < first + per_group)).nonzero().squeeze(1)
         if rows.numel() == 0:

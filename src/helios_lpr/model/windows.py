@@ -149,8 +149,14 @@ class WindowPlan:
     coords: Tensor
     table_rows: int = 0  # L of the RPE tables of this window kind
     rpe_rows: Tensor | None = None  # (U,) flat table rows a * L + r that occur in this plan
+    rpe_table_rows: Tensor | None = None  # (U,) the same rows of a table viewed as (L 3, h, d)
     positions: Tensor | None = None  # the positions the windows were cut from (reused by the RPE)
     _rpe_ready: bool = field(default=False, repr=False)
+
+    @property
+    def singletons(self) -> bool:
+        """Every window holds one token (attention output = v + the zero offset's value rows)."""
+        return len(self.buckets) == 1 and self.buckets[0].tokens.shape[1] == 1
 
     def size_histogram(self) -> dict[int, int]:
         """{window size: number of windows}."""
@@ -216,6 +222,14 @@ def group_windows(key: Tensor, coords: Tensor, bucketing: Bucketing = "pow2") ->
     return WindowPlan(buckets, flat_tokens, spans, gather_back, counts, coords)
 
 
+def singleton_plan(coords: Tensor) -> WindowPlan:
+    """The plan of windows that hold one token each, in row order (no sort: none is needed)."""
+    n = coords.shape[0]
+    rows = torch.arange(n, device=coords.device)
+    bucket = WindowBucket(rows.view(n, 1), torch.ones((n, 1), dtype=torch.bool, device=rows.device))
+    return WindowPlan([bucket], rows, [(0, n)], rows, torch.ones_like(rows), coords)
+
+
 def _separable_rpe(quant: Tensor, tokens: Tensor) -> Tensor:
     """(N, k) bins, (W, S) tokens -> (W, S, S, k) rows quant_i - quant_j + 23 in [0, 46]."""
     q = quant[tokens]  # (W, S, k)
@@ -230,10 +244,17 @@ def _flatten_rows(rpe: Tensor, rows: int) -> Tensor:
 @dataclass(frozen=True)
 class CubicWindows:
     """Cubic windows of edge ``size`` voxel units, anchored at coordinate 0 (authors_compat: at
-    each scan's minimum voxel coordinate per axis)."""
+    each scan's minimum voxel coordinate per axis).
+
+    voxel_stride: the spacing of the coordinates the windows cut (a level's stride; every coordinate,
+    and every position relative to a scan minimum, is a multiple of it). A window no wider than it
+    holds one voxel, so the plan needs no sort (HeLiOS's 4 m windows from stride 4 on, NETWORK.md
+    bug 5).
+    """
 
     size: float
     authors_compat: bool = False
+    voxel_stride: int = 1
 
     @property
     def table_rows(self) -> int:
@@ -249,11 +270,18 @@ class CubicWindows:
         return xyz - scan_minimum(xyz, coords[:, 0]) if self.authors_compat else xyz
 
     def plan(self, coords: Tensor, bucketing: Bucketing) -> WindowPlan:
+        if self.size <= self.voxel_stride:
+            return singleton_plan(coords)
         w = (self.size,) * 3
         key = linear_window_key(coords[:, 0], window_indices(self.positions(coords), w))
         return group_windows(key, coords, bucketing)
 
     def add_rpe(self, plan: WindowPlan) -> None:
+        if plan.singletons:  # q_i - q_i + 23 on every axis, whatever the arithmetic of the bins
+            zero = torch.full((1, 1, 1, 3), RPE_BINS - 1, device=plan.coords.device)
+            rows = _flatten_rows(zero, CUBIC_TABLE_ROWS)
+            plan.buckets[0].rpe = rows.expand(plan.buckets[0].tokens.shape[0], 1, 1, 3)
+            return
         positions = self.positions(plan.coords)
         if self.authors_compat:  # float32 bins: offsets 0, 1, 2, 3 of 4 units -> 0, 5, 11, 17
             window = torch.full((3,), self.size, dtype=torch.float32, device=positions.device)
@@ -324,16 +352,21 @@ class SphericalWindows:
             quant = rpe_quant(sph[:, :2], self.size[:2], self.dtype)
             r = sph[:, 2]
         for bucket in plan.buckets:
-            angular = _separable_rpe(quant, bucket.tokens)  # (W, S, S, 2)
-            rt = r[bucket.tokens]  # (W, S)
-            dr = rt.unsqueeze(2) - rt.unsqueeze(1)  # (W, S, S) query minus key
+            w, s = bucket.tokens.shape
+            if s == 1:  # windows of one token: the zero offset (23, 23, radial row of dr = 0)
+                angular = torch.full((1, 1, 1, 2), RPE_BINS - 1, device=r.device)
+                dr = r.new_zeros((1, 1, 1))
+            else:
+                angular = _separable_rpe(quant, bucket.tokens)  # (W, S, S, 2)
+                rt = r[bucket.tokens]  # (W, S)
+                dr = rt.unsqueeze(2) - rt.unsqueeze(1)  # (W, S, S) query minus key
             if self.authors_compat:  # unclamped bins may reach row 47; rows clamped to the table
                 angular = angular.clamp(0, SPHERICAL_TABLE_ROWS - 1)
                 radial = sptr.radial_rows(dr, self.radial_step)
             else:
                 radial = radial_rpe_index(dr, self.radial_step)
             rpe = torch.cat([angular, radial.unsqueeze(-1)], dim=-1)  # (W, S, S, 3)
-            bucket.rpe = _flatten_rows(rpe, SPHERICAL_TABLE_ROWS)
+            bucket.rpe = _flatten_rows(rpe, SPHERICAL_TABLE_ROWS).expand(w, s, s, 3)
 
 
 Windows = CubicWindows | SphericalWindows
@@ -378,3 +411,4 @@ def _compact_rpe(plan: WindowPlan) -> None:
     for bucket in plan.buckets:
         bucket.rpe = compact[bucket.rpe]
     plan.rpe_rows = used
+    plan.rpe_table_rows = (used % plan.table_rows) * 3 + used // plan.table_rows  # row r 3 + a
