@@ -246,10 +246,10 @@ class CubicWindows:
     """Cubic windows of edge ``size`` voxel units, anchored at coordinate 0 (authors_compat: at
     each scan's minimum voxel coordinate per axis).
 
-    voxel_stride: the spacing of the coordinates the windows cut (a level's stride; every coordinate,
-    and every position relative to a scan minimum, is a multiple of it). A window no wider than it
-    holds one voxel, so the plan needs no sort (HeLiOS's 4 m windows from stride 4 on, NETWORK.md
-    bug 5).
+    voxel_stride: the spacing of the coordinates the windows cut (a level's stride: every
+    coordinate, and every position relative to a scan minimum, is a multiple of it). A window no
+    wider than it holds one voxel, so the plan needs no sort (HeLiOS's 4 m windows from stride 4
+    on, NETWORK.md bug 5).
     """
 
     size: float
