@@ -131,10 +131,11 @@ def main() -> None:
     torch.manual_seed(0)
     weight = torch.randn(27, 64, 64) * 0.1
     scatter_inputs = ["feats", "in_rows", "out_rows", "starts", "out_like"]
+    gather_inputs = ["feats", "in_rows", "starts", "positions"]
     variants = {
         "padded": (Padded(weight), ["feats", "nbr"]),
         "pairs + scatter": (PairsScatter(weight), scatter_inputs),
-        "pairs + gather-back": (PairsGatherBack(weight), ["feats", "in_rows", "starts", "positions"]),
+        "pairs + gather-back": (PairsGatherBack(weight), gather_inputs),
     }
     n, k = inputs["nbr"].shape
     print(f"level-0 k3 table: {n} voxels, {inputs['in_rows'].shape[0]} pairs of {n * k} slots "
