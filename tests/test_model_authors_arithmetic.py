@@ -148,7 +148,8 @@ def test_stride_2_cubic_pairs_use_rows_12_and_34():
     clean = CubicWindows(4.0)
     plan = clean.plan(coords - torch.tensor([0, 10, 20, 30]), "pow2")
     clean.add_rpe(plan)
-    assert (plan.buckets[0].rpe[0] - torch.arange(3) * 47)[0, 1].tolist() == [11, 23, 23]
+    rows = plan.rpe_rows[plan.buckets[0].rpe]
+    assert (rows[0] - torch.arange(3) * 47)[0, 1].tolist() == [11, 23, 23]
 
 
 @pytest.mark.parametrize("level", [0, 1, 2, 3])

@@ -57,7 +57,7 @@ def test_describe_maps_builds_no_map(monkeypatch):
 
     for module, name in ((sparse, "_dense_grid_neighbours"), (sparse, "up_map"),
                          (sparse, "_pairs"), (sparse, "coords_to_keys"),
-                         (windows, "group_windows"), (windows, "_separable_rpe")):
+                         (windows, "group_windows"), (windows, "_pair_tokens")):
         monkeypatch.setattr(module, name, refuse)
     with torch.no_grad():
         model.describe_maps(maps)

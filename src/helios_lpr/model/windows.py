@@ -230,15 +230,38 @@ def singleton_plan(coords: Tensor) -> WindowPlan:
     return WindowPlan([bucket], rows, [(0, n)], rows, torch.ones_like(rows), coords)
 
 
-def _separable_rpe(quant: Tensor, tokens: Tensor) -> Tensor:
-    """(N, k) bins, (W, S) tokens -> (W, S, S, k) rows quant_i - quant_j + 23 in [0, 46]."""
-    q = quant[tokens]  # (W, S, k)
-    return q.unsqueeze(2) - q.unsqueeze(1) + (RPE_BINS - 1)
+def _pair_tokens(plan: WindowPlan) -> tuple[Tensor, Tensor]:
+    """Query and key token of every (window, i, j) slot of the plan's buckets, bucket after
+    bucket: (P,) each, P = sum W S^2 (one pass of the RPE arithmetic then serves every bucket)."""
+    queries, keys = [], []
+    for bucket in plan.buckets:
+        w, s = bucket.tokens.shape
+        queries.append(bucket.tokens[:, :, None].expand(w, s, s).reshape(-1))
+        keys.append(bucket.tokens[:, None, :].expand(w, s, s).reshape(-1))
+    return torch.cat(queries), torch.cat(keys)
 
 
-def _flatten_rows(rpe: Tensor, rows: int) -> Tensor:
-    """(W, S, S, 3) per-axis rows -> flat rows a * L + r_a of a table viewed as (3 L, ...)."""
-    return rpe + torch.arange(3, device=rpe.device) * rows
+def _separable_rows(quant: Tensor, queries: Tensor, keys: Tensor) -> Tensor:
+    """(N, k) bins, (P,) query and key tokens -> (P, k) rows quant_i - quant_j + 23 in [0, 46]."""
+    return quant[queries] - quant[keys] + (RPE_BINS - 1)
+
+
+def _assign_rpe(plan: WindowPlan, rows: Tensor, table_rows: int) -> None:
+    """(P, 3) per-axis rows r_a of the slots of ``_pair_tokens`` -> each bucket's (W, S, S, 3)
+    index into the U flat table rows a * L + r_a that occur (few at coarse strides: the cubic
+    branch at stride 2 uses 9 of 141, so the attention projects onto U rows, not 3 L)."""
+    plan.table_rows = table_rows
+    flat = rows + torch.arange(3, device=rows.device) * table_rows  # (P, 3)
+    present = torch.zeros(3 * table_rows, dtype=torch.bool, device=rows.device)
+    present[flat.reshape(-1)] = True  # a presence mask instead of a sort: rows come out sorted
+    used = present.nonzero().squeeze(1)  # (U,)
+    compact = (torch.cumsum(present, 0) - 1)[flat]  # (P, 3) rank among the used rows
+    sizes = [b.tokens.shape[0] * b.tokens.shape[1] ** 2 for b in plan.buckets]
+    for bucket, part in zip(plan.buckets, compact.split(sizes), strict=True):
+        w, s = bucket.tokens.shape
+        bucket.rpe = part.view(w, s, s, 3)
+    plan.rpe_rows = used
+    plan.rpe_table_rows = (used % table_rows) * 3 + used // table_rows  # row r 3 + a
 
 
 @dataclass(frozen=True)
@@ -278,9 +301,9 @@ class CubicWindows:
 
     def add_rpe(self, plan: WindowPlan) -> None:
         if plan.singletons:  # q_i - q_i + 23 on every axis, whatever the arithmetic of the bins
-            zero = torch.full((1, 1, 1, 3), RPE_BINS - 1, device=plan.coords.device)
-            rows = _flatten_rows(zero, CUBIC_TABLE_ROWS)
-            plan.buckets[0].rpe = rows.expand(plan.buckets[0].tokens.shape[0], 1, 1, 3)
+            n = plan.buckets[0].tokens.shape[0]
+            zero = torch.full((1, 3), RPE_BINS - 1, device=plan.coords.device)
+            _assign_rpe(plan, zero.expand(n, 3), CUBIC_TABLE_ROWS)
             return
         positions = self.positions(plan.coords)
         if self.authors_compat:  # float32 bins: offsets 0, 1, 2, 3 of 4 units -> 0, 5, 11, 17
@@ -288,8 +311,7 @@ class CubicWindows:
             quant = sptr.rpe_bins(positions.float(), window, sptr.cubic_quantum(window))
         else:
             quant = rpe_quant(positions, (self.size,) * 3)
-        for bucket in plan.buckets:
-            bucket.rpe = _flatten_rows(_separable_rpe(quant, bucket.tokens), CUBIC_TABLE_ROWS)
+        _assign_rpe(plan, _separable_rows(quant, *_pair_tokens(plan)), CUBIC_TABLE_ROWS)
 
 
 @dataclass(frozen=True)
@@ -351,22 +373,16 @@ class SphericalWindows:
         else:
             quant = rpe_quant(sph[:, :2], self.size[:2], self.dtype)
             r = sph[:, 2]
-        for bucket in plan.buckets:
-            w, s = bucket.tokens.shape
-            if s == 1:  # windows of one token: the zero offset (23, 23, radial row of dr = 0)
-                angular = torch.full((1, 1, 1, 2), RPE_BINS - 1, device=r.device)
-                dr = r.new_zeros((1, 1, 1))
-            else:
-                angular = _separable_rpe(quant, bucket.tokens)  # (W, S, S, 2)
-                rt = r[bucket.tokens]  # (W, S)
-                dr = rt.unsqueeze(2) - rt.unsqueeze(1)  # (W, S, S) query minus key
-            if self.authors_compat:  # unclamped bins may reach row 47; rows clamped to the table
-                angular = angular.clamp(0, SPHERICAL_TABLE_ROWS - 1)
-                radial = sptr.radial_rows(dr, self.radial_step)
-            else:
-                radial = radial_rpe_index(dr, self.radial_step)
-            rpe = torch.cat([angular, radial.unsqueeze(-1)], dim=-1)  # (W, S, S, 3)
-            bucket.rpe = _flatten_rows(rpe, SPHERICAL_TABLE_ROWS).expand(w, s, s, 3)
+        queries, keys = _pair_tokens(plan)
+        angular = _separable_rows(quant, queries, keys)  # (P, 2)
+        dr = r[queries] - r[keys]  # (P,) query minus key
+        if self.authors_compat:  # unclamped bins may reach row 47; rows clamped to the table
+            angular = angular.clamp(0, SPHERICAL_TABLE_ROWS - 1)
+            radial = sptr.radial_rows(dr, self.radial_step)
+        else:
+            radial = radial_rpe_index(dr, self.radial_step)
+        rows = torch.cat([angular, radial.unsqueeze(-1)], dim=-1)  # (P, 3)
+        _assign_rpe(plan, rows, SPHERICAL_TABLE_ROWS)
 
 
 Windows = CubicWindows | SphericalWindows
@@ -387,7 +403,6 @@ def cached_plan(
         cache[key] = plan
     if rpe and not plan._rpe_ready:
         windows.add_rpe(plan)
-        _compact_rpe(plan)
         plan._rpe_ready = True
     return plan
 
@@ -398,17 +413,3 @@ def expanded_angles(
     """Spherical window angles at ``level``: x expansion^level (r is never expanded)."""
     factor = expansion**level
     return (angles_deg[0] * factor, angles_deg[1] * factor)
-
-
-def _compact_rpe(plan: WindowPlan) -> None:
-    """Renumber the buckets' flat RPE rows to the U rows that occur (few at coarse strides: the
-    cubic branch at stride 2 uses 9 of 141), so the attention projects onto U rows, not 3 L."""
-    rows = torch.cat([b.rpe.reshape(-1) for b in plan.buckets])
-    present = torch.zeros(3 * plan.table_rows, dtype=torch.bool, device=rows.device)
-    present[rows] = True  # a presence mask instead of a sort: the rows come out sorted
-    used = present.nonzero().squeeze(1)  # (U,)
-    compact = torch.cumsum(present, 0) - 1  # row -> its rank among the used rows
-    for bucket in plan.buckets:
-        bucket.rpe = compact[bucket.rpe]
-    plan.rpe_rows = used
-    plan.rpe_table_rows = (used % plan.table_rows) * 3 + used // plan.table_rows  # row r 3 + a
