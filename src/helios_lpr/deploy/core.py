@@ -20,6 +20,7 @@ from helios_lpr.deploy.numpy_maps import LEVELS, MAPS_LAYOUT, TOP_DOWN
 from helios_lpr.model.attention import LocalSphericalAttention, RelativePositionTables
 from helios_lpr.model.backbone import ResidualBlock, SparseAttention
 from helios_lpr.model.segment import Segments
+from helios_lpr.model.windows import RPE_BINS
 
 
 def _rows(table: Tensor, index: Tensor) -> Tensor:
@@ -72,31 +73,51 @@ def _per_head(x: Tensor, table: Tensor) -> Tensor:
     return torch.matmul(x.transpose(0, 1), table.permute(1, 2, 0)).transpose(0, 1)
 
 
-def _attention(module: LocalSphericalAttention, x: Tensor, level_maps: tuple) -> Tensor:
-    """Cubic heads, then spherical heads, then the projection: (N, C) -> (N, C)."""
+def _attention(
+    module: LocalSphericalAttention, x: Tensor, level_maps: tuple, stride: int
+) -> Tensor:
+    """Cubic heads, then spherical heads, then the projection: (N, C) -> (N, C).
+
+    Where the cubic windows hold one voxel by construction (4 m windows from stride 4 on), the
+    cubic heads' output is v + the zero offset's value rows and their q and k are not projected,
+    as in eager inference (its cubic maps inputs go unused then)."""
     n, c = x.shape
-    qkv = F.linear(x, module.qkv.weight, module.qkv.bias).reshape(n, 3, -1, module.head_dim)
-    q, k, v = qkv[:, 0] * module.scale, qkv[:, 1], qkv[:, 2]
-    h = module.cubic_heads
+    d, h = module.head_dim, module.cubic_heads
+    weight, bias = module.qkv.weight, module.qkv.bias
     cubic, spherical = level_maps[:3], level_maps[3:]
-    out = [
-        _branch(q[:, :h], k[:, :h], v[:, :h], module.cubic_rpe, *cubic),
-        _branch(q[:, h:], k[:, h:], v[:, h:], module.spherical_rpe, *spherical),
-    ]
+    if module.cubic_windows(stride).one_voxel_each:
+        v = F.linear(x, weight[2 * c :], bias[2 * c :]).reshape(n, -1, d)  # (N, heads, d)
+        columns = slice(h * d, c)  # the spherical heads' q and k rows
+        rows = weight.view(3, c, -1)[:2, columns].reshape(-1, weight.shape[1])
+        qk = F.linear(x, rows, bias.view(3, c)[:2, columns].reshape(-1)).reshape(n, 2, -1, d)
+        zero = module.cubic_rpe.value[RPE_BINS - 1].sum(0)  # (h, d): rows 23 of the 3 axes
+        out = [
+            v[:, :h] + zero,
+            _branch(qk[:, 0] * module.scale, qk[:, 1], v[:, h:], module.spherical_rpe, *spherical),
+        ]
+    else:
+        qkv = F.linear(x, weight, bias).reshape(n, 3, -1, d)
+        q, k, v = qkv[:, 0] * module.scale, qkv[:, 1], qkv[:, 2]
+        out = [
+            _branch(q[:, :h], k[:, :h], v[:, :h], module.cubic_rpe, *cubic),
+            _branch(q[:, h:], k[:, h:], v[:, h:], module.spherical_rpe, *spherical),
+        ]
     return F.linear(torch.cat(out, 1).reshape(n, c), module.proj.weight, module.proj.bias)
 
 
-def _mixer(mixer: nn.Module | None, x: Tensor, level_maps: tuple) -> Tensor:
+def _mixer(mixer: nn.Module | None, x: Tensor, level_maps: tuple, stride: int) -> Tensor:
     if mixer is None:
         return x
-    out = _attention(mixer.attention, x, level_maps)
+    out = _attention(mixer.attention, x, level_maps, stride)
     return x + out if mixer.residual else out
 
 
-def _block(block: ResidualBlock, x: Tensor, subm: Tensor, level_maps: tuple) -> Tensor:
+def _block(
+    block: ResidualBlock, x: Tensor, subm: Tensor, level_maps: tuple, stride: int
+) -> Tensor:
     out = _bn_relu(block.norm1, _conv(x, block.conv1.weight, subm))
     out = _bn_relu(block.norm2, _conv(out, block.conv2.weight, subm), relu=False)
-    out = _mixer(block.mixer, out, level_maps)
+    out = _mixer(block.mixer, out, level_maps, stride)
     residual = x
     if block.shortcut is not None:
         residual = _bn_relu(block.shortcut[1], x @ block.shortcut[0].weight[0], relu=False)
@@ -140,14 +161,16 @@ class DenseCore(nn.Module):
         levels = []
         for level, (down, block) in enumerate(zip(bb.down, bb.blocks, strict=True)):
             x = _bn_relu(down[1], _conv(x, down[0].weight, named[f"down{level}"]))
-            x = _block(block[0], x, named[f"subm{level}"], attention_maps[level])
+            x = _block(block[0], x, named[f"subm{level}"], attention_maps[level], 2 ** (level + 1))
             levels.append(x)
         x = x @ bb.top.weight[0]
         for i, (up, lateral) in enumerate(zip(bb.up, bb.laterals, strict=True)):
             source = LEVELS - 2 - i
             finer = levels[source]
             x = _conv(x, up.weight, named[f"up{i}"])
-            side = _mixer(lateral[1], finer @ lateral[0].weight[0], attention_maps[source])
+            side = _mixer(
+                lateral[1], finer @ lateral[0].weight[0], attention_maps[source], 2 ** (source + 1)
+            )
             x = x + side
         return self._aggregate(x)
 

@@ -292,8 +292,13 @@ class CubicWindows:
         xyz = coords[:, 1:]
         return xyz - scan_minimum(xyz, coords[:, 0]) if self.authors_compat else xyz
 
+    @property
+    def one_voxel_each(self) -> bool:
+        """Whether every window holds one voxel by construction (no wider than the stride)."""
+        return self.size <= self.voxel_stride
+
     def plan(self, coords: Tensor, bucketing: Bucketing) -> WindowPlan:
-        if self.size <= self.voxel_stride:
+        if self.one_voxel_each:
             return singleton_plan(coords)
         w = (self.size,) * 3
         key = linear_window_key(coords[:, 0], window_indices(self.positions(coords), w))
