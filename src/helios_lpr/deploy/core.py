@@ -192,7 +192,7 @@ def export_onnx(
     with dynamic voxel counts and window widths; ``metadata`` joins the model's properties."""
     import onnx
 
-    core = DenseCore(model)
+    core = DenseCore(model).eval()  # the wrapper too: torch.onnx warns of a training-mode export
     names = input_names()
     tensors = tuple(torch.from_numpy(example[name]) for name in names)
     # the output level has more voxels than clusters (the authors' SALAD pads smaller scans)
