@@ -7,9 +7,10 @@ depend on the other scans of its batch (the authors' batch-minimum origin, bug 3
 
 Execution: tokens sorted by window key, windows bucketed by power-of-two capacity, one padded
 batched product per bucket with a key-padding mask. Singleton windows (most of them at 8192 points)
-take a direct path. With the value tables the probabilities are needed explicitly (value RPE is a
-scatter of p_ij into bins); without them `scaled_dot_product_attention` runs with the score bias as
-a float mask.
+take a direct path; in inference (no gradients) a branch whose windows all hold one token (the cubic
+branch from stride 4 on) does not project its q and k at all. With the value tables the
+probabilities are needed explicitly (value RPE is a scatter of p_ij into bins); without them
+`scaled_dot_product_attention` runs with the score bias as a float mask.
 """
 
 from __future__ import annotations
@@ -183,8 +184,8 @@ class LocalSphericalAttention(nn.Module):
             return self.qkv(x.feats).new_zeros((0, c), dtype=torch.float32)
         cubic_plan, spherical_plan = self.plans(x)
         h = self.cubic_heads
-        singletons = (cubic_plan is None or cubic_plan.singletons, spherical_plan.singletons)
-        if any(singletons) and not torch.is_grad_enabled():
+        one_token = spherical_plan.singletons or (cubic_plan is not None and cubic_plan.singletons)
+        if one_token and not torch.is_grad_enabled():
             return self._singleton_shortcut(x.feats, cubic_plan, spherical_plan)
         qkv = self.qkv(x.feats)  # (N, 3C) under the ambient autocast
         # fp32 island: scores, softmax, RPE gathers and the output projection.
