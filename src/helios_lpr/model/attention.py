@@ -57,14 +57,6 @@ class RelativePositionTables(nn.Module):
         """(L, 3, h, d) -> (3 L, h, d), row a * L + l, matching the plan's flat RPE rows."""
         return table.transpose(0, 1).reshape(-1, table.shape[2], table.shape[3])
 
-    @staticmethod
-    def used(table: Tensor, plan: WindowPlan) -> Tensor:
-        """(U, h, d): the rows of ``flat(table)`` that ``plan`` uses, gathered without the copy
-        of the transposed table."""
-        return table.reshape(-1, table.shape[2], table.shape[3]).index_select(
-            0, plan.rpe_table_rows
-        )
-
 
 class LocalSphericalAttention(nn.Module):
     """Half cubic, half local spherical window attention over the voxels of one level.
@@ -230,7 +222,7 @@ class LocalSphericalAttention(nn.Module):
                 if plan.singletons:
                     out = v[:, columns].reshape(n, -1, d)  # (N, h, d)
                     if tables is not None and tables.value is not None:
-                        out = out + tables.used(tables.value, plan).sum(0)
+                        out = out + tables.flat(tables.value)[plan.rpe_rows].sum(0)
                     outputs.append(out)
                     continue
                 qkv = torch.cat([qk[heads.start].float(), v[:, columns]], dim=1)
@@ -250,10 +242,11 @@ def window_attention(
     """(N, 3, H, d) fp32 q, k, v of all heads -> (N, h, d) outputs of ``heads`` in their windows."""
     flat = None
     if tables is not None:  # only the rows this plan uses: (U, h, d) each
+        used = plan.rpe_rows
         flat = (
-            tables.used(tables.query, plan),
-            tables.used(tables.key, plan),
-            None if tables.value is None else tables.used(tables.value, plan),
+            tables.flat(tables.query)[used],
+            tables.flat(tables.key)[used],
+            None if tables.value is None else tables.flat(tables.value)[used],
         )
     n, _, _, d = qkv.shape
     # one row gather into window order; index_select on a 2-D view is the fast kernel

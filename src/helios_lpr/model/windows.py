@@ -149,7 +149,6 @@ class WindowPlan:
     coords: Tensor
     table_rows: int = 0  # L of the RPE tables of this window kind
     rpe_rows: Tensor | None = None  # (U,) flat table rows a * L + r that occur in this plan
-    rpe_table_rows: Tensor | None = None  # (U,) the same rows of a table viewed as (L 3, h, d)
     positions: Tensor | None = None  # the positions the windows were cut from (reused by the RPE)
     _rpe_ready: bool = field(default=False, repr=False)
 
@@ -261,7 +260,6 @@ def _assign_rpe(plan: WindowPlan, rows: Tensor, table_rows: int) -> None:
         w, s = bucket.tokens.shape
         bucket.rpe = part.view(w, s, s, 3)
     plan.rpe_rows = used
-    plan.rpe_table_rows = (used % table_rows) * 3 + used // table_rows  # row r 3 + a
 
 
 @dataclass(frozen=True)
