@@ -8,7 +8,8 @@ times them in onnxruntime, interleaved:
 - ``padded``: one Gather of the table's rows, one MatMul (the core today);
 - ``pairs + scatter``: pairs sorted by offset (``model.sparse._pairs``), one Gather, K MatMuls on
   slices whose bounds are an input, ScatterElements(add) into the outputs (``index_add`` exports as
-  ScatterND, which onnxruntime summed wrongly for repeated rows: measured);
+  ScatterND, which onnxruntime summed wrongly for repeated rows: measured, and
+  microsoft/onnxruntime#18048, #23396);
 - ``pairs + gather-back``: the same products, summed by a Gather through an (N_out, K) table of
   pair positions and a ReduceSum instead of the scatter.
 
