@@ -12,12 +12,20 @@ ratio naive / auto, and fp32 against bf16 autocast (forced on, whatever the CPU:
     python benchmarks/inference.py --device cuda       # on a GPU machine
     python benchmarks/inference.py --models helios-s --skip-naive --amp   # fp32 vs bf16
     python benchmarks/inference.py --skip-naive --maps   # build_maps apart from describe_maps
+    python benchmarks/inference.py --skip-naive --reference da79599   # ratio to an older revision
+
+``--reference REV`` loads REV's network beside this checkout's in the same process (its package
+renamed, benchmarks/compare_inprocess.py) and times the two forwards interleaved scan by scan:
+the ratio survives this machine's drift, which separate runs a minute apart do not.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import statistics
+import sys
+import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -237,6 +245,35 @@ def apply_allocator(choice: str) -> str:
     return "tuned" if keep_freed_memory() else "system (not glibc, or HELIOS_MALLOC=system)"
 
 
+def extract_reference(rev: str, folder: str) -> tuple[str, str]:
+    """(rev, package name) of ``rev``'s src/helios_lpr importable from ``folder``."""
+    from compare_inprocess import extract
+
+    package = extract(rev, Path(folder))
+    sys.path.insert(0, folder)
+    return rev, package
+
+
+def against_reference(model, name: str, reference: tuple[str, str], args, scans) -> str:
+    """Interleaved forwards of the reference revision's ``name`` and ``model`` (same seed)."""
+    from compare_inprocess import interleave
+
+    rev, package = reference
+    torch.manual_seed(0)
+    theirs = importlib.import_module(f"{package}.model").build_model(name).eval()
+    times = interleave({rev: theirs, "this": model}, scans, args.repeats)
+    ratio = statistics.median(a / b for a, b in zip(times["this"], times[rev], strict=True))
+    with torch.inference_mode():
+        cosine = min(
+            float(torch.nn.functional.cosine_similarity(model([s]), theirs([s]))[0]) for s in scans
+        )
+    ours, old = statistics.median(times["this"]), statistics.median(times[rev])
+    return (
+        f"against {rev} in this process (interleaved, wall): this {ours:.1f} ms, {rev} {old:.1f}"
+        f" ms, same-scan ratio {ratio:.3f}; descriptor cosine >= {cosine:.7f}"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -264,6 +301,12 @@ def main() -> None:
         help="tuned: helios_lpr.allocator.keep_freed_memory() as the helios command does (where "
         "the code measured has it); system: glibc's defaults",
     )
+    parser.add_argument(
+        "--reference",
+        metavar="REV",
+        help="also time git revision REV's network interleaved with this checkout's, in this "
+        "process (CPU), and print the same-scan ratio and the smallest descriptor cosine",
+    )
     args = parser.parse_args()
     allocator = apply_allocator(args.malloc)
     torch.set_num_threads(args.threads)
@@ -287,6 +330,8 @@ def main() -> None:
         voxels.append(" / ".join(map(str, counts)))
     print(f"voxels at strides 1 / 2 / 4 / 8 / 16: {'; '.join(voxels)}")
     algorithms = ["auto", "gemm", "grouped"] + ([] if args.skip_naive else ["naive"])
+    folder = tempfile.TemporaryDirectory() if args.reference else None
+    reference = extract_reference(args.reference, folder.name) if folder else None
     for name in args.models:
         torch.manual_seed(0)
         model = build_model(name).to(device).eval()
@@ -302,6 +347,8 @@ def main() -> None:
             print(f"{'':9s} ratio naive / auto: {med:.2f}x median, {low:.2f}x min")
         if args.maps:
             print(f"{'':9s} {maps_summary(time_maps(model, scans, args.repeats, sync, clock))}")
+        if reference is not None:
+            print(f"{'':9s} {against_reference(model, name, reference, args, scans)}")
         if args.amp:
             from helios_lpr.model.precision import amp_enabled
 
