@@ -83,20 +83,18 @@ def _attention(
     as in eager inference (its cubic maps inputs go unused then)."""
     n, c = x.shape
     d, h = module.head_dim, module.cubic_heads
-    weight, bias = module.qkv.weight, module.qkv.bias
     cubic, spherical = level_maps[:3], level_maps[3:]
     if module.cubic_windows(stride).one_voxel_each:
-        v = F.linear(x, weight[2 * c :], bias[2 * c :]).reshape(n, -1, d)  # (N, heads, d)
-        columns = slice(h * d, c)  # the spherical heads' q and k rows
-        rows = weight.view(3, c, -1)[:2, columns].reshape(-1, weight.shape[1])
-        qk = F.linear(x, rows, bias.view(3, c)[:2, columns].reshape(-1)).reshape(n, 2, -1, d)
+        v = module.project_v(x).reshape(n, -1, d)  # (N, heads, d)
+        spherical_heads = slice(h, h + module.spherical_heads)
+        qk = module.project_qk(x, spherical_heads).reshape(n, 2, -1, d)
         zero = module.cubic_rpe.value[RPE_BINS - 1].sum(0)  # (h, d): rows 23 of the 3 axes
         out = [
             v[:, :h] + zero,
             _branch(qk[:, 0] * module.scale, qk[:, 1], v[:, h:], module.spherical_rpe, *spherical),
         ]
     else:
-        qkv = F.linear(x, weight, bias).reshape(n, 3, -1, d)
+        qkv = F.linear(x, module.qkv.weight, module.qkv.bias).reshape(n, 3, -1, d)
         q, k, v = qkv[:, 0] * module.scale, qkv[:, 1], qkv[:, 2]
         out = [
             _branch(q[:, :h], k[:, :h], v[:, :h], module.cubic_rpe, *cubic),

@@ -195,6 +195,19 @@ class LocalSphericalAttention(nn.Module):
             out = torch.cat(outputs, dim=1).reshape(n, c)  # (N, C): [cubic heads | spherical heads]
             return F.linear(out, self.proj.weight.float(), self.proj.bias.float())
 
+    def project_v(self, feats: Tensor) -> Tensor:
+        """(N, C) -> (N, C): the v part of ``qkv`` alone (its last C output rows)."""
+        c = self.channels
+        return F.linear(feats, self.qkv.weight[2 * c :], self.qkv.bias[2 * c :])
+
+    def project_qk(self, feats: Tensor, heads: slice) -> Tensor:
+        """(N, C) -> (N, 2 h d): q then k of ``heads`` alone (their rows of ``qkv``)."""
+        c, d = self.channels, self.head_dim
+        columns = slice(heads.start * d, heads.stop * d)
+        weight, bias = self.qkv.weight, self.qkv.bias
+        rows = weight.view(3, c, -1)[:2, columns].reshape(-1, weight.shape[1])
+        return F.linear(feats, rows, bias.view(3, c)[:2, columns].reshape(-1))
+
     def _singleton_shortcut(
         self, feats: Tensor, cubic_plan: WindowPlan | None, spherical_plan: WindowPlan
     ) -> Tensor:
@@ -202,18 +215,16 @@ class LocalSphericalAttention(nn.Module):
         on): its output is v + the zero offset's value rows, so its q and k are not projected.
         Equal to the general path (softmax over one score is 1)."""
         n, c, d = feats.shape[0], self.channels, self.head_dim
-        weight, bias = self.qkv.weight, self.qkv.bias
-        v = F.linear(feats, weight[2 * c :], bias[2 * c :])  # (N, C) under the ambient autocast
+        v = self.project_v(feats)  # (N, C) under the ambient autocast
         h = self.cubic_heads
         branches = [(slice(h, h + self.spherical_heads), spherical_plan, self.spherical_rpe)]
         if cubic_plan is not None:
             branches.insert(0, (slice(0, h), cubic_plan, self.cubic_rpe))
-        qk = {}  # q and k rows of the branches with windows of several tokens: (N, 2 h d)
-        for heads, plan, _ in branches:
-            if not plan.singletons:
-                columns = slice(heads.start * d, heads.stop * d)
-                rows = weight.view(3, c, -1)[:2, columns].reshape(-1, weight.shape[1])
-                qk[heads.start] = F.linear(feats, rows, bias.view(3, c)[:2, columns].reshape(-1))
+        qk = {  # q and k of the branches with windows of several tokens: (N, 2 h d)
+            heads.start: self.project_qk(feats, heads)
+            for heads, plan, _ in branches
+            if not plan.singletons
+        }
         with torch.autocast(device_type=feats.device.type, enabled=False):
             v = v.float()
             outputs = []

@@ -249,7 +249,6 @@ def _assign_rpe(plan: WindowPlan, rows: Tensor, table_rows: int) -> None:
     """(P, 3) per-axis rows r_a of the slots of ``_pair_tokens`` -> each bucket's (W, S, S, 3)
     index into the U flat table rows a * L + r_a that occur (few at coarse strides: the cubic
     branch at stride 2 uses 9 of 141, so the attention projects onto U rows, not 3 L)."""
-    plan.table_rows = table_rows
     flat = rows + torch.arange(3, device=rows.device) * table_rows  # (P, 3)
     present = torch.zeros(3 * table_rows, dtype=torch.bool, device=rows.device)
     present[flat.reshape(-1)] = True  # a presence mask instead of a sort: rows come out sorted
