@@ -405,6 +405,7 @@ def test_inference_shortcut_for_one_token_windows_equals_the_general_path(rng, i
     else:
         points = rng.normal([14.0, -3.0, 0.5], [2.0, 1.5, 0.7], size=(300, 3))
     x = sparse(voxel_coords(points, 4), 64, 4)
+    torch.manual_seed(0)  # the module's initial weights
     module = LocalSphericalAttention(64, level=1)
     randomize_tables(module)
     cubic, spherical = module.plans(x)
