@@ -14,6 +14,9 @@ ratio naive / auto, and fp32 against bf16 autocast (forced on, whatever the CPU:
     python benchmarks/inference.py --skip-naive --maps   # build_maps apart from describe_maps
     python benchmarks/inference.py --skip-naive --reference da79599   # ratio to an older revision
 
+Every run also times ``fuse_for_inference(model)`` (BN, lateral and top convs folded into their
+neighbours: what ``helios describe`` and the place database run) against the unfused network.
+
 ``--reference REV`` loads REV's network beside this checkout's in the same process (its package
 renamed, benchmarks/compare_inprocess.py) and times the two forwards interleaved scan by scan:
 the ratio survives this machine's drift, which separate runs a minute apart do not.
@@ -254,23 +257,54 @@ def extract_reference(rev: str, folder: str) -> tuple[str, str]:
     return rev, package
 
 
-def against_reference(model, name: str, reference: tuple[str, str], args, scans) -> str:
-    """Interleaved forwards of the reference revision's ``name`` and ``model`` (same seed)."""
+def fused_against_unfused(model, scans, repeats: int) -> str:
+    """``fuse_for_inference(model)`` (what ``helios describe`` and the place database run)
+    interleaved with ``model`` scan by scan: medians, same-scan ratio, smallest cosine."""
     from compare_inprocess import interleave
+    from helios_lpr.model.fuse import fuse_for_inference
+
+    fused = fuse_for_inference(model)
+    times = interleave({"unfused": model, "fused": fused}, scans, repeats)
+    ratio = statistics.median(
+        a / b for a, b in zip(times["fused"], times["unfused"], strict=True)
+    )
+    with torch.inference_mode():
+        cosine = min(
+            float(torch.nn.functional.cosine_similarity(fused([s]), model([s]))[0]) for s in scans
+        )
+    return (
+        f"fused (BN, lateral and top convs folded): {statistics.median(times['fused']):.1f} ms "
+        f"against unfused {statistics.median(times['unfused']):.1f} ms, same-scan ratio "
+        f"{ratio:.3f}; descriptor cosine >= {cosine:.7f}"
+    )
+
+
+def against_reference(model, name: str, reference: tuple[str, str], args, scans) -> str:
+    """Interleaved forwards of the reference revision's ``name``, ``model`` and its fused copy
+    (same seed)."""
+    from compare_inprocess import interleave
+    from helios_lpr.model.fuse import fuse_for_inference
 
     rev, package = reference
     torch.manual_seed(0)
     theirs = importlib.import_module(f"{package}.model").build_model(name).eval()
-    times = interleave({rev: theirs, "this": model}, scans, args.repeats)
-    ratio = statistics.median(a / b for a, b in zip(times["this"], times[rev], strict=True))
+    fused = fuse_for_inference(model)
+    times = interleave({rev: theirs, "this": model, "fused": fused}, scans, args.repeats)
+
+    def ratio(label: str) -> float:
+        return statistics.median(a / b for a, b in zip(times[label], times[rev], strict=True))
+
     with torch.inference_mode():
         cosine = min(
-            float(torch.nn.functional.cosine_similarity(model([s]), theirs([s]))[0]) for s in scans
+            float(torch.nn.functional.cosine_similarity(m([s]), theirs([s]))[0])
+            for s in scans
+            for m in (model, fused)
         )
     ours, old = statistics.median(times["this"]), statistics.median(times[rev])
     return (
-        f"against {rev} in this process (interleaved, wall): this {ours:.1f} ms, {rev} {old:.1f}"
-        f" ms, same-scan ratio {ratio:.3f}; descriptor cosine >= {cosine:.7f}"
+        f"against {rev} in this process (interleaved, wall): this {ours:.1f} ms, fused "
+        f"{statistics.median(times['fused']):.1f} ms, {rev} {old:.1f} ms; same-scan ratio "
+        f"{ratio('this'):.3f} (fused {ratio('fused'):.3f}); descriptor cosine >= {cosine:.7f}"
     )
 
 
@@ -347,6 +381,8 @@ def main() -> None:
             print(f"{'':9s} ratio naive / auto: {med:.2f}x median, {low:.2f}x min")
         if args.maps:
             print(f"{'':9s} {maps_summary(time_maps(model, scans, args.repeats, sync, clock))}")
+        if device.type == "cpu" and args.clock == "wall":
+            print(f"{'':9s} {fused_against_unfused(model, scans, args.repeats)}")
         if reference is not None:
             print(f"{'':9s} {against_reference(model, name, reference, args, scans)}")
         if args.amp:

@@ -62,16 +62,23 @@ def _run(*args):
 def test_describe_with_a_weights_file_uses_those_weights(town, weights_file, tmp_path):
     from helios_lpr import describe
     from helios_lpr.io import load_scan
+    from helios_lpr.model.fuse import fuse_for_inference
 
     files = sorted((town / "Town01-Ouster" / "LiDAR").glob("*.bin"))[:2]
     out = tmp_path / "d.npz"
     result = _run("describe", *files, "--model", "helios-s", "--weights", weights_file,
                   "--out", out, "--no-progress")  # fmt: skip
     assert result.exit_code == 0, result.output
-    expected = describe(
-        build_model("helios-s", weights=weights_file), [load_scan(f, "benchmark") for f in files]
-    )
+    model = build_model("helios-s", weights=weights_file)
+    scans = [load_scan(f, "benchmark") for f in files]
+    expected = describe(fuse_for_inference(model), scans)  # the CLI runs the fused network
     np.testing.assert_array_equal(np.load(out)["descriptors"], expected)
+    # in fp32 the fused network's descriptors are the unfused network's, to float rounding
+    result = _run("describe", *files, "--model", "helios-s", "--weights", weights_file,
+                  "--out", out, "--no-progress", "--amp", "off")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    unfused = describe(model, scans, amp="off")
+    np.testing.assert_allclose(np.load(out)["descriptors"], unfused, rtol=0, atol=1e-6)
 
 
 def test_describe_weights_errors_exit_2(town, weights_file, tmp_path):

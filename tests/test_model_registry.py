@@ -106,6 +106,7 @@ def test_cli_describe_writes_npz_from_a_name_and_from_a_checkpoint(tmp_path):
 
     from helios_lpr.cli import app
     from helios_lpr.config import HeliosConfig
+    from helios_lpr.model.fuse import fuse_for_inference
     from helios_lpr.training.checkpoint import save_checkpoint
 
     rng = np.random.default_rng(4)
@@ -125,8 +126,9 @@ def test_cli_describe_writes_npz_from_a_name_and_from_a_checkpoint(tmp_path):
     save_checkpoint(tmp_path / "best.safetensors", model, config)
     result = runner.invoke(app, [*args, "--model", str(tmp_path), "--out", str(tmp_path / "b.npz")])
     assert result.exit_code == 0, result.output
-    expected = describe(
-        model, [np.fromfile(f, np.float32).reshape(-1, 4)[:, :3] * 100 for f in files]
+    expected = describe(  # the CLI runs the fused network (model/fuse.py)
+        fuse_for_inference(model),
+        [np.fromfile(f, np.float32).reshape(-1, 4)[:, :3] * 100 for f in files],
     )
     np.testing.assert_allclose(np.load(tmp_path / "b.npz")["descriptors"], expected, atol=1e-5)
 

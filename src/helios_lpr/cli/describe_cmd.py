@@ -95,12 +95,14 @@ def describe_cmd(
     from helios_lpr import describe
     from helios_lpr.devices import apply_conv_backend
     from helios_lpr.io import ScanFormatError, load_scan
+    from helios_lpr.model.fuse import fused_if_helios
 
     torch_device = device_or_fail(device)
     try:
         if amp not in ("auto", "on", "off"):
             raise ValueError(f"--amp must be auto, on or off, got {amp!r}")
         net, label, untrained = _load_model(model, torch_device, weights)
+        net = fused_if_helios(net)  # BN, lateral and top convs folded (model/fuse.py)
         apply_conv_backend(net, conv_backend, torch_device)
     except (ValueError, OSError) as exc:
         fail(str(exc))

@@ -167,9 +167,12 @@ class LocalSphericalAttention(nn.Module):
         return cubic, spherical
 
     def forward(self, x: SparseTensor) -> Tensor:
-        n, c = x.feats.shape
-        if c != self.channels:
-            raise ValueError(f"LocalSphericalAttention: expected {self.channels} channels, got {c}")
+        n, c_in = x.feats.shape
+        c = self.channels
+        if c_in != self.qkv.in_features:  # C, or the lateral conv's input once fused into qkv
+            raise ValueError(
+                f"LocalSphericalAttention: expected {self.qkv.in_features} channels, got {c_in}"
+            )
         if x.coords.shape != (n, 4):
             raise ValueError(f"LocalSphericalAttention: coords {tuple(x.coords.shape)} != ({n}, 4)")
         if n == 0:

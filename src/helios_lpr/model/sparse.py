@@ -81,17 +81,15 @@ class SparseTensor:
 
 def coords_to_keys(coords: torch.Tensor) -> torch.Tensor:
     """(N, 4) int64 [batch, x, y, z] -> (N,) int64 keys that sort by batch, then x, y, z."""
-    if coords.numel() and (
-        int(coords[:, 1:].abs().max()) >= _COORD_LIMIT
-        or int(coords[:, 0].min()) < 0
-        or int(coords[:, 0].max()) >= _MAX_BATCH
-    ):
-        raise ValueError(
-            f"sparse coordinates out of range: |x|, |y|, |z| must be < {_COORD_LIMIT} voxels "
-            f"and the batch index in [0, {_MAX_BATCH}); got max |xyz| "
-            f"{int(coords[:, 1:].abs().max())}, batch [{int(coords[:, 0].min())}, "
-            f"{int(coords[:, 0].max())}] (are the points in /100 units?)"
-        )
+    if coords.numel():
+        low, high = (v.tolist() for v in torch.aminmax(coords, dim=0))  # one pass, one sync
+        reach = max(max(-v for v in low[1:]), max(high[1:]))  # max |x|, |y|, |z|
+        if reach >= _COORD_LIMIT or low[0] < 0 or high[0] >= _MAX_BATCH:
+            raise ValueError(
+                f"sparse coordinates out of range: |x|, |y|, |z| must be < {_COORD_LIMIT} voxels "
+                f"and the batch index in [0, {_MAX_BATCH}); got max |xyz| {reach}, batch "
+                f"[{low[0]}, {high[0]}] (are the points in /100 units?)"
+            )
     shifted = coords[:, 1:] + _AXIS_OFFSET  # (N, 3), non-negative
     return (
         (coords[:, 0] << (3 * _AXIS_BITS))
@@ -155,6 +153,9 @@ _DENSE_GRID_MAX_CELLS = 1 << 23
 def _scan_boxes(x: SparseTensor, reach: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-scan low corners (B, 3), padded by ``reach``, and the common slab size (3,) in cells."""
     xyz, batch = x.coords[:, 1:], x.coords[:, 0]
+    if x.batch_size == 1 and xyz.shape[0]:  # one scan (inference): one reduction
+        low, high = torch.aminmax(xyz, dim=0)  # (3,) each
+        return (low - reach)[None], (high - low + 2 * reach) // x.stride + 1
     index = batch[:, None].expand(-1, 3)
     big = torch.iinfo(torch.int64).max
     low = torch.full((x.batch_size, 3), big, dtype=torch.int64, device=xyz.device)
@@ -445,11 +446,13 @@ class _GroupedPairs(torch.autograd.Function):
         w = weight.to(dtype)
         gathered = feats.to(dtype).index_select(0, in_rows)  # (P, C_in)
         products = gathered.new_empty(in_rows.numel(), weight.shape[2])  # (P, C_out)
-        start = 0
-        for k, count in enumerate(counts):
-            if count:
-                torch.mm(gathered[start : start + count], w[k], out=products[start : start + count])
-            start += count
+        # the offsets' row blocks as views made in one call each (a Python slice per offset
+        # costs more than the small products at coarse strides)
+        for rows, w_k, out_rows_k in zip(
+            gathered.split(counts), w.unbind(0), products.split(counts), strict=True
+        ):
+            if rows.shape[0]:
+                torch.mm(rows, w_k, out=out_rows_k)
         accumulate = _accumulation_dtype(dtype)
         out = products.new_zeros(n_out, weight.shape[2], dtype=accumulate)
         out = out.index_add_(0, out_rows, products.to(accumulate)).to(dtype)  # (N_out, C_out)
@@ -469,14 +472,18 @@ class _GroupedPairs(torch.autograd.Function):
             grad_products.new_empty(in_rows.numel(), weight.shape[1]) if need_feats else None
         )
         grad_weight = torch.zeros_like(weight) if need_weight else None
-        start = 0
-        for k, count in enumerate(ctx.counts):
-            rows = slice(start, start + count)
-            if count and gathered is not None:
-                grad_weight[k] = torch.mm(gathered[rows].t(), grad_products[rows])
-            if count and grad_gathered is not None:
-                torch.mm(grad_products[rows], w[k].t(), out=grad_gathered[rows])
-            start += count
+        counts = ctx.counts
+        blocks = grad_products.split(counts)  # (count_k, C_out) per offset
+        if gathered is not None:
+            for k, (rows, grad_rows) in enumerate(zip(gathered.split(counts), blocks, strict=True)):
+                if rows.shape[0]:
+                    grad_weight[k] = torch.mm(rows.t(), grad_rows)
+        if grad_gathered is not None:
+            for grad_rows, w_k, out in zip(
+                blocks, w.unbind(0), grad_gathered.split(counts), strict=True
+            ):
+                if grad_rows.shape[0]:
+                    torch.mm(grad_rows, w_k.t(), out=out)
         grad_feats = None
         if grad_gathered is not None:
             accumulate = _accumulation_dtype(dtype)
@@ -554,10 +561,12 @@ def _kaiming_fan_out(weight: torch.Tensor) -> None:
 
 
 class SparseConv(nn.Module):
-    """Sparse 3-D convolution without bias.
+    """Sparse 3-D convolution, without bias as the paper's network.
 
     kernel_size odd, stride 1: submanifold (output on the input voxels). kernel_size 2, stride 2:
     strided conv onto the parent voxels floor(c / 2s) x 2s. kernel_size 1: per-voxel linear map.
+    ``bias`` is None; ``model.fuse.fuse_for_inference`` sets a (C_out,) one where it folds the
+    BatchNorm that follows into the conv.
     """
 
     def __init__(
@@ -578,8 +587,15 @@ class SparseConv(nn.Module):
             torch.empty(volume, in_channels, out_channels)
         )  # (K, C_in, C_out)
         _kaiming_fan_out(self.weight)
+        self.register_parameter("bias", None)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
+        out = self._convolve(x)
+        if self.bias is None:
+            return out
+        return out.replace_feats(out.feats + self.bias.to(out.feats.dtype))
+
+    def _convolve(self, x: SparseTensor) -> SparseTensor:
         if x.feats.shape[1] != self.in_channels:
             raise ValueError(f"expected {self.in_channels} input channels, got {x.feats.shape[1]}")
         if self.kernel_size == 1:

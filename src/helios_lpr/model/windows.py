@@ -100,19 +100,27 @@ def radial_rpe_index(dr: Tensor, step: float = RADIAL_RPE_STEP) -> Tensor:
 
 def linear_window_key(batch: Tensor, indices: Tensor) -> Tensor:
     """(N,) batch, (N, k) int64 window indices -> (N,) int64 key, injective per (batch, window)."""
-    key = torch.zeros_like(batch)
+    columns = torch.cat([batch[:, None], indices], dim=1)  # (N, 1 + k)
+    if columns.shape[0] == 0:
+        return torch.zeros_like(batch)
+    lows, highs = (v.tolist() for v in torch.aminmax(columns, dim=0))  # one pass, one sync
+    extents = [high - low + 1 for low, high in zip(lows, highs, strict=True)]
     extent_total = 1
-    for column in [batch, *indices.unbind(1)]:
-        low = int(column.min())
-        extent = int(column.max()) - low + 1
+    for extent in extents:
         extent_total *= extent
         if extent_total >= 2**62:
             raise ValueError(
                 "helios_lpr.model.windows: window indices span too wide a range for an int64 key "
                 f"(extent product {extent_total}); are the coordinates in voxel units?"
             )
-        key = key * extent + (column - low)
-    return key
+    # key = sum_c (column_c - low_c) prod_{c' > c} extent_c': Horner's scheme as one product;
+    # every term and the sum stay below the extent product (< 2^62)
+    strides = [1] * len(extents)
+    for c in range(len(extents) - 2, -1, -1):
+        strides[c] = strides[c + 1] * extents[c + 1]
+    low = torch.tensor(lows, dtype=columns.dtype, device=columns.device)
+    weights = torch.tensor(strides, dtype=columns.dtype, device=columns.device)
+    return ((columns - low) * weights).sum(dim=1)
 
 
 @dataclass

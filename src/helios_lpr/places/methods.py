@@ -63,6 +63,9 @@ def _handcrafted(name: str, method: Any) -> PlaceMethod:
 
 def _model_describer(model: Any) -> Callable[[list[np.ndarray]], np.ndarray]:
     from helios_lpr.inference import describe
+    from helios_lpr.model.fuse import fused_if_helios
+
+    model = fused_if_helios(model)  # BN, lateral and top convs folded (model/fuse.py)
 
     def run(scans_m: list[np.ndarray]) -> np.ndarray:
         # a fresh generator per call: a scan's descriptor never depends on earlier calls
