@@ -1,6 +1,7 @@
 """onnxruntime's dense core against eager PyTorch, ms per scan on the inference benchmark's scans.
 
-Per model: exports the core (random weights, torch seed 0) to a temporary file, then times,
+Per model: exports the core (random weights, torch seed 0; the core of ``fuse_for_inference``'s
+copy, as ``helios export`` writes it) to a temporary file, then times, against that fused copy,
 interleaved scan by scan at batch 1: the eager forward, eager ``describe_maps`` on prebuilt maps,
 onnxruntime on the same maps (layout v1 arrays) and the whole ``OnnxDescriber`` path (build_maps,
 arrays, onnxruntime). Prints medians and the largest |ORT - eager| of the descriptors.
@@ -25,6 +26,7 @@ from helios_lpr.allocator import keep_freed_memory  # noqa: E402
 from helios_lpr.deploy import export_model  # noqa: E402
 from helios_lpr.deploy.layout import input_names, maps_arrays  # noqa: E402
 from helios_lpr.model import build_model  # noqa: E402
+from helios_lpr.model.fuse import fuse_for_inference  # noqa: E402
 from inference import load_scans  # noqa: E402
 
 
@@ -35,7 +37,8 @@ def time_model(name: str, scans, threads: int, repeats: int, folder: Path) -> di
     model = build_model(name).eval()
     core = folder / f"{name}.onnx"
     if not core.exists():
-        export_model(model, name, {}, core)
+        export_model(model, name, {}, core)  # writes the core of the fused copy
+    model = fuse_for_inference(model)  # the eager network `helios describe` runs
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     # spinning workers would slow the eager torch runs interleaved with onnxruntime's 3-4x on two

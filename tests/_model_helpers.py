@@ -35,3 +35,23 @@ def real_benchmark_scans(real_file) -> list[torch.Tensor]:
         points_m = load_scan(real_file(relative), fmt)
         scans.append(torch.from_numpy(to_benchmark(points_m, rng)[:, :3]))
     return scans
+
+
+def trained_looking_model(name: str, seed: int = 5, **overrides) -> torch.nn.Module:
+    """A model whose BatchNorms hold non-trivial statistics and affine parameters (a fresh BN is
+    the identity in eval, which would fold to nothing)."""
+    from helios_lpr.model import build_model
+    from helios_lpr.model.sparse import SparseBatchNorm
+
+    torch.manual_seed(seed)
+    model = build_model(name, **overrides)
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for module in model.modules():
+            if isinstance(module, SparseBatchNorm):
+                c = module.num_features
+                module.running_mean.copy_(torch.rand(c, generator=generator) - 0.5)
+                module.running_var.copy_(0.5 + 1.5 * torch.rand(c, generator=generator))
+                module.weight.copy_(0.5 + torch.rand(c, generator=generator))
+                module.bias.copy_(0.4 * torch.rand(c, generator=generator) - 0.2)
+    return model.eval()

@@ -8,12 +8,13 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from _model_helpers import lidar_like_scan, real_benchmark_scans
+from _model_helpers import lidar_like_scan, real_benchmark_scans, trained_looking_model
 from helios_lpr.config import HeliosConfig, ModelConfig
 from helios_lpr.deploy.core import DenseCore
 from helios_lpr.deploy.layout import as_tensors, input_names, maps_arrays
 from helios_lpr.model import build_model
 from helios_lpr.model.checkpoint import load_model, save_checkpoint
+from helios_lpr.model.fuse import fuse_for_inference
 
 # exporting takes about a minute on two quiet cores, several on a loaded machine
 pytestmark = pytest.mark.timeout(1200)
@@ -33,8 +34,12 @@ def test_dense_core_equals_the_network(name, overrides):
     scan = [lidar_like_scan(np.random.default_rng(3), n=4000)]
     with torch.no_grad():
         expected = model(scan)
-        got = DenseCore(model)(*as_tensors(maps_arrays(model.build_maps(scan))))
+        inputs = as_tensors(maps_arrays(model.build_maps(scan)))
+        got = DenseCore(model)(*inputs)
+        fused = DenseCore(fuse_for_inference(trained_looking_model(name, **overrides)))(*inputs)
+        unfused = trained_looking_model(name, **overrides)(scan)  # BNs that fold to something
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fused, unfused, rtol=1e-5, atol=1e-6)  # what export writes
 
 
 def test_dense_core_refuses_networks_it_does_not_reproduce():

@@ -81,12 +81,16 @@ def test_amp_auto_follows_the_cpu_bf16_check(monkeypatch):
         precision.amp_enabled("bf16", "cpu")
 
 
-def test_cpu_bf16_check_reads_the_amx_and_avx512_bf16_flags(tmp_path):
-    with_flag = tmp_path / "cpuinfo_bf16"
-    with_flag.write_text("processor\t: 0\nflags\t\t: fpu avx512f avx512_bf16\n")
+def test_cpu_bf16_check_reads_the_amx_flag_and_not_avx512_bf16_alone(tmp_path):
+    with_amx = tmp_path / "cpuinfo_amx"
+    with_amx.write_text("processor\t: 0\nflags\t\t: fpu avx512f avx512_bf16 amx_bf16 amx_tile\n")
+    dot_products_only = tmp_path / "cpuinfo_avx512_bf16"  # measured no faster than fp32
+    dot_products_only.write_text("processor\t: 0\nflags\t\t: fpu avx512f avx512_bf16\n")
     without = tmp_path / "cpuinfo_plain"
     without.write_text("processor\t: 0\nflags\t\t: fpu avx512f avx512bw\n")
-    assert "avx512_bf16" in precision._cpuinfo_flags(with_flag)
+    assert precision._cpuinfo_flags(with_amx) & set(precision._BF16_CPU_FLAGS)
+    assert "avx512_bf16" in precision._cpuinfo_flags(dot_products_only)
+    assert not precision._cpuinfo_flags(dot_products_only) & set(precision._BF16_CPU_FLAGS)
     assert not precision._cpuinfo_flags(without) & set(precision._BF16_CPU_FLAGS)
     assert precision._cpuinfo_flags(tmp_path / "missing") == set()
 

@@ -7,28 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from _model_helpers import lidar_like_scan, real_benchmark_scans
+from _model_helpers import lidar_like_scan, real_benchmark_scans, trained_looking_model
 from helios_lpr.model import build_model
 from helios_lpr.model.backbone import SparseAttention
 from helios_lpr.model.fuse import fuse_for_inference, fused_if_helios
 from helios_lpr.model.sparse import SparseBatchNorm, SparseConv, SparseConvTranspose
-
-
-def _trained_looking(name: str, seed: int = 5, **overrides) -> torch.nn.Module:
-    """A model whose BatchNorms hold non-trivial statistics and affine parameters (a fresh BN is
-    the identity in eval, which would fold to nothing)."""
-    torch.manual_seed(seed)
-    model = build_model(name, **overrides)
-    generator = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for module in model.modules():
-            if isinstance(module, SparseBatchNorm):
-                c = module.num_features
-                module.running_mean.copy_(torch.rand(c, generator=generator) - 0.5)
-                module.running_var.copy_(0.5 + 1.5 * torch.rand(c, generator=generator))
-                module.weight.copy_(0.5 + torch.rand(c, generator=generator))
-                module.bias.copy_(0.4 * torch.rand(c, generator=generator) - 0.2)
-    return model.eval()
 
 
 def _scans(seeds=(3, 4), n: int = 2500) -> list[torch.Tensor]:
@@ -48,14 +31,14 @@ def _assert_same_descriptors(got: torch.Tensor, expected: torch.Tensor) -> None:
      ("helios-s", {"norm": "scan"}), ("minkloc3dv2", {})],
 )  # fmt: skip
 def test_fused_network_gives_the_descriptors_of_the_original(name, overrides):
-    model, scans = _trained_looking(name, **overrides), _scans()
+    model, scans = trained_looking_model(name, **overrides), _scans()
     fused = fuse_for_inference(model)
     with torch.no_grad():
         _assert_same_descriptors(fused(scans), model(scans))
 
 
 def test_fusion_folds_every_batch_norm_lateral_conv_and_the_top_conv():
-    model = _trained_looking("helios-s")
+    model = trained_looking_model("helios-s")
     fused = fuse_for_inference(model)
     assert not any(isinstance(m, SparseBatchNorm) for m in fused.modules())
     assert isinstance(fused.backbone.top, torch.nn.Identity)
@@ -72,7 +55,7 @@ def test_fusion_folds_every_batch_norm_lateral_conv_and_the_top_conv():
 
 
 def test_fusion_leaves_the_original_model_unchanged():
-    model = _trained_looking("helios-s")
+    model = trained_looking_model("helios-s")
     before = {k: v.clone() for k, v in model.state_dict().items()}
     structure = repr(model)
     fuse_for_inference(model)
@@ -83,7 +66,7 @@ def test_fusion_leaves_the_original_model_unchanged():
 
 
 def test_fused_network_runs_on_the_maps_of_the_original():
-    model, scans = _trained_looking("helios-s"), _scans()
+    model, scans = trained_looking_model("helios-s"), _scans()
     fused = fuse_for_inference(model)
     with torch.no_grad():
         expected = fused(scans)
@@ -104,7 +87,7 @@ def test_fused_if_helios_leaves_other_models_alone():
     torch.manual_seed(0)
     other = build_model("pointnetvlad")
     assert fused_if_helios(other) is other
-    helios = _trained_looking("helios-s")
+    helios = trained_looking_model("helios-s")
     assert fused_if_helios(helios) is not helios
 
 

@@ -149,7 +149,7 @@ class TrainConfig(Section):
     seed: int = Field(0, ge=0)
     workers: int = Field(0, ge=0)  # DataLoader worker processes; 0 = load in the main process
     device: str = "auto"  # auto | cpu | cuda | cuda:N (helios_lpr.devices.resolve_device)
-    # bf16 autocast: auto = CUDA with bf16 or a CPU with AMX / avx512_bf16 (model/precision.py),
+    # bf16 autocast: auto = CUDA with bf16 or a CPU with AMX (model/precision.py),
     # "on" (quoted: YAML reads a bare on as true), off; true (older configs: GPU-only bf16) = auto
     amp: Literal["auto", "on", "off"] = "auto"
     augment: bool = True

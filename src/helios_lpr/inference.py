@@ -39,7 +39,7 @@ def describe(
     after); ``rng`` draws the padding points of short clouds (default: seed 0, so reruns are
     identical). ``sources`` (file names) only improve error messages. A scan's descriptor does not
     depend on the other scans of its batch. ``amp``: bf16 autocast, "auto" (CUDA with bf16, CPUs
-    with AMX / avx512_bf16), "on" or "off" (``helios_lpr.model.precision``).
+    with AMX), "on" or "off" (``helios_lpr.model.precision``).
     """
     from helios_lpr.model.precision import amp_enabled, bf16_autocast
 

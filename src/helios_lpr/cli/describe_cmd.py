@@ -73,7 +73,7 @@ def describe_cmd(
     amp: str = typer.Option(
         "auto",
         "--amp",
-        help="bf16 autocast: auto (CUDA with bf16, CPUs with AMX / avx512_bf16), on, off.",
+        help="bf16 autocast: auto (CUDA with bf16, CPUs with AMX), on, off.",
     ),
 ) -> None:
     """Compute one global descriptor per scan and write them to an .npz.

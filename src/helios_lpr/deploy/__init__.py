@@ -45,7 +45,10 @@ def export_model(model: Any, name: str, overrides: dict[str, Any], out: str | Pa
         "authors_compat": json.dumps(authors),
         "clusters": str(int(model.aggregator.clusters)),
     }
-    return export_onnx(model, example, out, metadata)
+    from helios_lpr.model.fuse import fuse_for_inference
+
+    # the core of the fused copy: BN, lateral and top convs folded (model/fuse.py), fewer products
+    return export_onnx(fuse_for_inference(model), example, out, metadata)
 
 
 def _example_cloud(n: int = 4000) -> np.ndarray:

@@ -41,8 +41,17 @@ def _conv(feats: Tensor, weight: Tensor, nbr: Tensor) -> Tensor:
 
 
 def _bn_relu(bn: nn.Module, x: Tensor, relu: bool = True) -> Tensor:
-    x = nn.BatchNorm1d.forward(bn, x)
+    """BN (an Identity where ``fuse_for_inference`` folded it into the conv), then ReLU."""
+    if not isinstance(bn, nn.Identity):
+        x = nn.BatchNorm1d.forward(bn, x)
     return torch.relu(x) if relu else x
+
+
+def _conv_of(conv: nn.Module, feats: Tensor, nbr: Tensor | None = None) -> Tensor:
+    """A SparseConv's product through its table (``nbr``; None for a 1x1 conv), plus its bias
+    where a BN was folded in."""
+    out = feats @ conv.weight[0] if nbr is None else _conv(feats, conv.weight, nbr)
+    return out if conv.bias is None else out + conv.bias
 
 
 def _branch(
@@ -81,7 +90,7 @@ def _attention(
     Where the cubic windows hold one voxel by construction (4 m windows from stride 4 on), the
     cubic heads' output is v + the zero offset's value rows and their q and k are not projected,
     as in eager inference (its cubic maps inputs go unused then)."""
-    n, c = x.shape
+    n, c = x.shape[0], module.channels  # x: (N, C), or (N, C_l) with a lateral conv folded in
     d, h = module.head_dim, module.cubic_heads
     cubic, spherical = level_maps[:3], level_maps[3:]
     if module.cubic_windows(stride).one_voxel_each:
@@ -113,12 +122,12 @@ def _mixer(mixer: nn.Module | None, x: Tensor, level_maps: tuple, stride: int) -
 def _block(
     block: ResidualBlock, x: Tensor, subm: Tensor, level_maps: tuple, stride: int
 ) -> Tensor:
-    out = _bn_relu(block.norm1, _conv(x, block.conv1.weight, subm))
-    out = _bn_relu(block.norm2, _conv(out, block.conv2.weight, subm), relu=False)
+    out = _bn_relu(block.norm1, _conv_of(block.conv1, x, subm))
+    out = _bn_relu(block.norm2, _conv_of(block.conv2, out, subm), relu=False)
     out = _mixer(block.mixer, out, level_maps, stride)
     residual = x
     if block.shortcut is not None:
-        residual = _bn_relu(block.shortcut[1], x @ block.shortcut[0].weight[0], relu=False)
+        residual = _bn_relu(block.shortcut[1], _conv_of(block.shortcut[0], x), relu=False)
     return torch.relu(out + residual)
 
 
@@ -155,20 +164,25 @@ class DenseCore(nn.Module):
                   for part in ("keys", "mask", "rows"))
             for level in range(LEVELS)
         ]  # fmt: skip
-        x = _bn_relu(bb.stem[1], _conv(named["voxel_feats"], bb.stem[0].weight, named["stem"]))
+        x = _bn_relu(bb.stem[1], _conv_of(bb.stem[0], named["voxel_feats"], named["stem"]))
         levels = []
         for level, (down, block) in enumerate(zip(bb.down, bb.blocks, strict=True)):
-            x = _bn_relu(down[1], _conv(x, down[0].weight, named[f"down{level}"]))
+            x = _bn_relu(down[1], _conv_of(down[0], x, named[f"down{level}"]))
             x = _block(block[0], x, named[f"subm{level}"], attention_maps[level], 2 ** (level + 1))
             levels.append(x)
-        x = x @ bb.top.weight[0]
+        if not isinstance(bb.top, nn.Identity):  # folded into up[0] by fuse_for_inference
+            x = x @ bb.top.weight[0]
         for i, (up, lateral) in enumerate(zip(bb.up, bb.laterals, strict=True)):
             source = LEVELS - 2 - i
             finer = levels[source]
             x = _conv(x, up.weight, named[f"up{i}"])
-            side = _mixer(
-                lateral[1], finer @ lateral[0].weight[0], attention_maps[source], 2 ** (source + 1)
-            )
+            if len(lateral) == 1:  # fused: the lateral conv is inside the attention's qkv
+                side = _mixer(lateral[0], finer, attention_maps[source], 2 ** (source + 1))
+            else:
+                side = _mixer(
+                    lateral[1], finer @ lateral[0].weight[0], attention_maps[source],
+                    2 ** (source + 1),
+                )  # fmt: skip
             x = x + side
         return self._aggregate(x)
 

@@ -1,8 +1,10 @@
-"""bf16 autocast where the hardware runs it fast: CUDA with bf16, CPUs with AMX or avx512_bf16.
+"""bf16 autocast where the hardware runs it fast: CUDA with bf16, CPUs with AMX.
 
 ``amp`` settings (``train.amp``, ``describe(amp=...)``, ``helios describe --amp``):
-- ``"auto"``: on for CUDA devices with bf16 and for CPUs whose flags show AMX (``amx_bf16``) or
-  ``avx512_bf16``; off elsewhere (a CPU without them emulates bf16 and gets slower);
+- ``"auto"``: on for CUDA devices with bf16 and for CPUs whose flags show AMX (``amx_bf16``); off
+  elsewhere. A CPU without bf16 instructions emulates bf16 and gets slower; one with
+  ``avx512_bf16`` but no AMX (a 2-core AMD EPYC here) ran the HeLiOS forward 0.87-0.90x as fast in
+  bf16 as in fp32 on 2 threads and 1.01x on one (docs/BENCHMARKS.md), so it stays in fp32;
 - ``"on"``: bf16 autocast on any device; ``"off"``: fp32.
 Here ``True`` / ``False`` mean ``"on"`` / ``"off"``; ``train.amp`` reads an old boolean as
 ``"auto"`` / ``"off"`` (config.py) and needs a quoted ``"on"``, since YAML reads a bare on as true.
@@ -18,8 +20,9 @@ from pathlib import Path
 import torch
 
 AMP_SETTINGS = ("auto", "on", "off")
-# CPU flags (as /proc/cpuinfo names them) of native bf16 matrix instructions.
-_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+# CPU flags (as /proc/cpuinfo names them) of bf16 matrix units fast enough for "auto" (AMX; not
+# avx512_bf16's dot products alone, measured no faster than fp32 for this network).
+_BF16_CPU_FLAGS = ("amx_bf16",)
 
 
 def normalize_amp(setting: str | bool) -> str:
@@ -47,13 +50,10 @@ def _cpuinfo_flags(path: Path = Path("/proc/cpuinfo")) -> set[str]:
 
 @functools.cache
 def cpu_has_native_bf16() -> bool:
-    """True if this CPU has AMX-bf16 or avx512_bf16 (torch's own query, else /proc/cpuinfo)."""
-    queries = [
-        getattr(torch.cpu, name, None)
-        for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
-    ]
-    if all(callable(q) for q in queries):
-        return any(bool(q()) for q in queries)
+    """True if this CPU has AMX (torch's own query, else the amx_bf16 flag of /proc/cpuinfo)."""
+    query = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    if callable(query):
+        return bool(query())
     return bool(_cpuinfo_flags() & set(_BF16_CPU_FLAGS))
 
 
