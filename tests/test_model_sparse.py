@@ -19,6 +19,7 @@ from helios_lpr.model.sparse import (
     down_map,
     keys_to_coords,
     segment_mean,
+    sorted_unique,
     submanifold_map,
 )
 
@@ -302,3 +303,14 @@ def test_scan_norm_normalises_each_scan_by_its_own_voxels_in_training_and_evalua
     assert torch.allclose(alone, together, atol=1e-5)
     assert torch.allclose(alone, evaluated, atol=1e-5)
     assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in model.modules())
+
+
+@pytest.mark.parametrize("n", [0, 7, 4096, 4097, 8192, 40000])
+def test_sorted_unique_equals_torch_unique_on_either_side_of_the_numpy_threshold(n):
+    generator = torch.Generator().manual_seed(n)
+    keys = torch.randint(-3000, 3000, (n,), generator=generator) * (1 << 33)  # duplicates, < 0
+    assert torch.equal(sorted_unique(keys), torch.unique(keys, sorted=True))
+    strided = torch.stack([keys, keys + 1], dim=1)[:, 1]  # a non-contiguous view
+    assert torch.equal(sorted_unique(strided), torch.unique(strided, sorted=True))
+    with torch.inference_mode():
+        assert torch.equal(sorted_unique(keys.clone()), torch.unique(keys, sorted=True))

@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import torch
 
-from helios_lpr.model.sparse import SparseTensor, coords_to_keys, keys_to_coords
+from helios_lpr.model.sparse import SparseTensor, coords_to_keys, keys_to_coords, sorted_unique
 
 # Points are in /100 units, so a 0.01 quantisation step is a 1 m voxel.
 QUANTIZATION_STEP = 0.01
@@ -48,7 +48,7 @@ def quantize(
         voxel = torch.floor(grid / scale).to(torch.int64)  # (N, 3)
         batch = torch.full((voxel.shape[0], 1), b, dtype=torch.int64, device=voxel.device)
         keys.append(coords_to_keys(torch.cat([batch, voxel], dim=1)))
-    unique_keys = torch.unique(torch.cat(keys), sorted=True)
+    unique_keys = sorted_unique(torch.cat(keys))
     coords = keys_to_coords(unique_keys)  # (N_voxels, 4)
     feats = torch.ones(coords.shape[0], 1, dtype=torch.float32, device=coords.device)
     return SparseTensor(coords, feats, stride=1, batch_size=len(points))

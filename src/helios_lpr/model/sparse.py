@@ -25,6 +25,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -107,6 +108,21 @@ def keys_to_coords(keys: torch.Tensor) -> torch.Tensor:
     y = ((keys >> _AXIS_BITS) & mask) - _AXIS_OFFSET
     z = (keys & mask) - _AXIS_OFFSET
     return torch.stack([batch, x, y, z], dim=1)
+
+
+# torch's CPU sort costs about 6x more per element above 4096 elements (torch 2.13 on this
+# project's 2-core EPYC: torch.unique of 8192 int64 keys 0.5 ms against 0.05 ms through NumPy's
+# sort; docs/BENCHMARKS.md), and every scan quantises 8192 points.
+_NUMPY_SORT_MIN_KEYS = 4096
+
+
+def sorted_unique(keys: torch.Tensor) -> torch.Tensor:
+    """``torch.unique(keys, sorted=True)`` of (N,) int64 keys, the same values: through NumPy's
+    sort for CPU tensors above ``_NUMPY_SORT_MIN_KEYS`` keys. (With ``return_inverse`` the NumPy
+    route measured slower from 16k keys on, so ``down_map`` keeps torch.unique.)"""
+    if keys.device.type != "cpu" or keys.numel() <= _NUMPY_SORT_MIN_KEYS:
+        return torch.unique(keys, sorted=True)
+    return torch.unique_consecutive(torch.from_numpy(np.sort(keys.numpy())))
 
 
 def _offset_keys(offsets: torch.Tensor) -> torch.Tensor:

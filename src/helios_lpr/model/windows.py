@@ -181,11 +181,10 @@ def group_windows(key: Tensor, coords: Tensor, bucketing: Bucketing = "pow2") ->
     device = key.device
     # one stable sort: tokens grouped by window (ascending key), row order kept inside a window
     order = torch.argsort(key, stable=True)
-    sorted_key = key[order]
-    first = torch.ones(n, dtype=torch.bool, device=device)
-    first[1:] = sorted_key[1:] != sorted_key[:-1]
-    window_of_sorted = torch.cumsum(first, 0) - 1  # window id of each sorted token
-    counts = torch.bincount(window_of_sorted, minlength=1 if n else 0)
+    # window id of each sorted token (ascending key) and the tokens per window
+    _, window_of_sorted, counts = torch.unique_consecutive(
+        key[order], return_inverse=True, return_counts=True
+    )
     start = torch.cumsum(counts, 0) - counts
     slot = torch.arange(n, device=device) - start[window_of_sorted]  # position inside the window
     if bucketing == "pow2":
