@@ -236,7 +236,7 @@ class LocalSphericalAttention(nn.Module):
                 if plan.singletons:
                     out = v[:, columns].reshape(n, -1, d)  # (N, h, d)
                     if tables is not None and tables.value is not None:
-                        out = out + tables.flat(tables.value)[plan.rpe_rows].sum(0)
+                        out = out + tables.flat(tables.value).index_select(0, plan.rpe_rows).sum(0)
                     outputs.append(out)
                     continue
                 qkv = torch.cat([qk[heads.start].float(), v[:, columns]], dim=1)
@@ -258,9 +258,9 @@ def window_attention(
     if tables is not None:  # only the rows this plan uses: (U, h, d) each
         used = plan.rpe_rows
         flat = (
-            tables.flat(tables.query)[used],
-            tables.flat(tables.key)[used],
-            None if tables.value is None else tables.flat(tables.value)[used],
+            tables.flat(tables.query).index_select(0, used),
+            tables.flat(tables.key).index_select(0, used),
+            None if tables.value is None else tables.flat(tables.value).index_select(0, used),
         )
     n, _, _, d = qkv.shape
     # one row gather into window order; index_select on a 2-D view is the fast kernel
@@ -331,7 +331,10 @@ def _small_windows_rpe(
     """RPE by gathering each pair's table rows: (W, S, S, h, d) per table, cheap for small S."""
 
     def pair_rows(table: Tensor) -> Tensor:
-        return table[rpe].sum(3).permute(0, 3, 1, 2, 4)  # (W, S, S, 3, h, d) -> (W, h, i, j, d)
+        # index_select on the (U, h d) view: ~2x faster than table[rpe] on CPU (measured)
+        rows = table.reshape(table.shape[0], -1).index_select(0, rpe.reshape(-1))
+        rows = rows.view(*rpe.shape, *table.shape[1:])  # (W, S, S, 3, h, d)
+        return rows.sum(3).permute(0, 3, 1, 2, 4)  # -> (W, h, i, j, d)
 
     bias = (qb.unsqueeze(3) * pair_rows(flat[0])).sum(-1)  # q_i . Tq[r(i, j)]: (W, h, i, j)
     bias = bias + (kb.unsqueeze(2) * pair_rows(flat[1])).sum(-1)  # k_j . Tk[r(i, j)]

@@ -194,7 +194,7 @@ def _dense_grid_neighbours(x: SparseTensor, offsets: torch.Tensor) -> torch.Tens
         return None
     n, device = x.coords.shape[0], x.coords.device
     batch = x.coords[:, 0]
-    cell = (x.coords[:, 1:] - low[batch]) // x.stride  # (N, 3) inside the scan's slab
+    cell = (x.coords[:, 1:] - low.index_select(0, batch)) // x.stride  # (N, 3) in its slab
     local = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]  # (N,)
     step = offsets // x.stride  # (K, 3)
     delta = (step[:, 0] * dims[1] + step[:, 1]) * dims[2] + step[:, 2]  # (K,) linear offsets
@@ -410,8 +410,10 @@ class _GatherGemm(torch.autograd.Function):
         padded = torch.cat([f, f.new_zeros(1, c_in)])  # (N_in + 1, C_in)
         w2d = weight.to(dtype).reshape(k * c_in, c_out)
         out = f.new_empty(n_out, c_out)
+        # one input channel (the stem): a 1-D gather, 3-5x faster than rows of one element
+        source = padded.view(-1) if c_in == 1 else padded
         for rows in _row_chunks(n_out, k * c_in):
-            cols = padded.index_select(0, nbr[rows].reshape(-1)).view(-1, k * c_in)  # (n, K C_in)
+            cols = source.index_select(0, nbr[rows].reshape(-1)).view(-1, k * c_in)  # (n, K C_in)
             torch.mm(cols, w2d, out=out[rows])
         ctx.save_for_backward(feats, weight, nbr)
         ctx.dtype = dtype
@@ -516,7 +518,7 @@ def _pairs(nbr: torch.Tensor, n_in: int) -> tuple[torch.Tensor, torch.Tensor, li
     offset, out_rows = valid_t.nonzero(
         as_tuple=True
     )  # row-major: sorted by offset, then output row
-    in_rows = nbr[out_rows, offset]
+    in_rows = nbr.reshape(-1).index_select(0, out_rows * nbr.shape[1] + offset)  # nbr[o, k]
     counts = valid_t.sum(dim=1).tolist()
     return in_rows, out_rows, counts
 

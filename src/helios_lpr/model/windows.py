@@ -179,14 +179,17 @@ def group_windows(key: Tensor, coords: Tensor, bucketing: Bucketing = "pow2") ->
     """
     n = key.shape[0]
     device = key.device
+    # Gathers are index_select and writes index_copy_ / index_fill_ (every index here is 1-D and
+    # the written positions distinct): about 2x faster on CPU than t[i] and t[i] = v (measured).
+    take = torch.index_select
     # one stable sort: tokens grouped by window (ascending key), row order kept inside a window
     order = torch.argsort(key, stable=True)
     # window id of each sorted token (ascending key) and the tokens per window
     _, window_of_sorted, counts = torch.unique_consecutive(
-        key[order], return_inverse=True, return_counts=True
+        take(key, 0, order), return_inverse=True, return_counts=True
     )
     start = torch.cumsum(counts, 0) - counts
-    slot = torch.arange(n, device=device) - start[window_of_sorted]  # position inside the window
+    slot = torch.arange(n, device=device) - take(start, 0, window_of_sorted)  # place in window
     if bucketing == "pow2":
         capacity = torch.pow(2, torch.ceil(torch.log2(counts.to(torch.float64)))).to(torch.int64)
     elif bucketing == "global":
@@ -202,21 +205,22 @@ def group_windows(key: Tensor, coords: Tensor, bucketing: Bucketing = "pow2") ->
     windows_per_bucket = torch.bincount(bucket_of_window, minlength=caps.shape[0])
     by_bucket = torch.argsort(bucket_of_window, stable=True)  # windows in (bucket, id) order
     first_window = torch.cumsum(windows_per_bucket, 0) - windows_per_bucket
-    rank = torch.empty_like(counts)
-    rank[by_bucket] = (
-        torch.arange(counts.shape[0], device=device) - first_window[bucket_of_window[by_bucket]]
+    within = torch.arange(counts.shape[0], device=device) - take(
+        first_window, 0, take(bucket_of_window, 0, by_bucket)
     )
+    rank = torch.empty_like(counts).index_copy_(0, by_bucket, within)  # rank inside the bucket
     slots_per_bucket = windows_per_bucket * caps
     bucket_offset = torch.cumsum(slots_per_bucket, 0) - slots_per_bucket
-    window_offset = bucket_offset[bucket_of_window] + rank * capacity  # first slot of each window
-    position = window_offset[window_of_sorted] + slot  # (N,) flat slot of each sorted token
+    # first slot of each window, then the flat slot of each sorted token
+    window_offset = take(bucket_offset, 0, bucket_of_window) + rank * capacity
+    position = take(window_offset, 0, window_of_sorted) + slot  # (N,)
     # padded slots repeat the window's first token (finite values, masked as keys)
-    flat_tokens = torch.repeat_interleave(order[start[by_bucket]], capacity[by_bucket])
-    flat_tokens[position] = order
+    first_token = take(order, 0, take(start, 0, by_bucket))
+    flat_tokens = torch.repeat_interleave(first_token, take(capacity, 0, by_bucket))
+    flat_tokens.index_copy_(0, position, order)
     flat_valid = torch.zeros(flat_tokens.shape[0], dtype=torch.bool, device=device)
-    flat_valid[position] = True
-    gather_back = torch.empty(n, dtype=torch.int64, device=device)
-    gather_back[order] = position
+    flat_valid.index_fill_(0, position, True)
+    gather_back = torch.empty(n, dtype=torch.int64, device=device).index_copy_(0, order, position)
 
     buckets, spans, offset = [], [], 0
     for s, w in zip(caps.tolist(), windows_per_bucket.tolist(), strict=True):
@@ -249,7 +253,7 @@ def _pair_tokens(plan: WindowPlan) -> tuple[Tensor, Tensor]:
 
 def _separable_rows(quant: Tensor, queries: Tensor, keys: Tensor) -> Tensor:
     """(N, k) bins, (P,) query and key tokens -> (P, k) rows quant_i - quant_j + 23 in [0, 46]."""
-    return quant[queries] - quant[keys] + (RPE_BINS - 1)
+    return quant.index_select(0, queries) - quant.index_select(0, keys) + (RPE_BINS - 1)
 
 
 def _assign_rpe(plan: WindowPlan, rows: Tensor, table_rows: int) -> None:
@@ -258,9 +262,10 @@ def _assign_rpe(plan: WindowPlan, rows: Tensor, table_rows: int) -> None:
     branch at stride 2 uses 9 of 141, so the attention projects onto U rows, not 3 L)."""
     flat = rows + torch.arange(3, device=rows.device) * table_rows  # (P, 3)
     present = torch.zeros(3 * table_rows, dtype=torch.bool, device=rows.device)
-    present[flat.reshape(-1)] = True  # a presence mask instead of a sort: rows come out sorted
+    present.index_fill_(0, flat.reshape(-1), True)  # a presence mask, not a sort: rows come sorted
     used = present.nonzero().squeeze(1)  # (U,)
-    compact = (torch.cumsum(present, 0) - 1)[flat]  # (P, 3) rank among the used rows
+    rank = torch.cumsum(present, 0) - 1
+    compact = rank.index_select(0, flat.reshape(-1)).view_as(flat)  # (P, 3) rank among used rows
     sizes = [b.tokens.shape[0] * b.tokens.shape[1] ** 2 for b in plan.buckets]
     for bucket, part in zip(plan.buckets, compact.split(sizes), strict=True):
         w, s = bucket.tokens.shape
@@ -384,7 +389,7 @@ class SphericalWindows:
             r = sph[:, 2]
         queries, keys = _pair_tokens(plan)
         angular = _separable_rows(quant, queries, keys)  # (P, 2)
-        dr = r[queries] - r[keys]  # (P,) query minus key
+        dr = r.index_select(0, queries) - r.index_select(0, keys)  # (P,) query minus key
         if self.authors_compat:  # unclamped bins may reach row 47; rows clamped to the table
             angular = angular.clamp(0, SPHERICAL_TABLE_ROWS - 1)
             radial = sptr.radial_rows(dr, self.radial_step)
