@@ -95,3 +95,10 @@ def test_fusing_a_model_without_a_sparse_pyramid_names_the_problem():
     torch.manual_seed(0)
     with pytest.raises(ValueError, match="MinkFPN backbone, got PointNetVLAD"):
         fuse_for_inference(build_model("pointnetvlad"))
+
+
+def test_fused_modules_follow_the_original_parameters_dtype_and_device():
+    model = trained_looking_model("helios-s").to(torch.float64)  # the device follows the same way
+    fused = fuse_for_inference(model)
+    assert {p.dtype for p in fused.parameters()} == {torch.float64}
+    assert {p.device for p in fused.parameters()} == {next(model.parameters()).device}

@@ -16,7 +16,8 @@ differently). Three folds, each exact in real arithmetic:
 
 Folds that do not apply are left out: scan norm (its statistics are each scan's own), a lateral
 without attention or with the residual attention option (the conv's output is needed itself).
-The copy is for inference only: its parameters do not require gradients, and training it would
+The RPE tables are stored axis-major (same values), so the flat form every forward takes is a
+view. The copy is for inference only: its parameters do not require gradients, and training it would
 train another parametrisation (no BN). Maps are those of the original (``build_maps`` looks at
 the convs' kernels and the windows, which the folds keep).
 """
@@ -28,6 +29,7 @@ import copy
 import torch
 from torch import nn
 
+from helios_lpr.model.attention import RelativePositionTables
 from helios_lpr.model.backbone import MinkFPN, ResidualBlock, SparseAttention
 from helios_lpr.model.sparse import SparseBatchNorm, SparseConv, SparseConvTranspose
 
@@ -46,6 +48,7 @@ def fuse_for_inference(model: nn.Module) -> nn.Module:
         _fold_batch_norms(fused.backbone)
         _fold_laterals(fused.backbone)
         _fold_top(fused.backbone)
+        _store_rpe_tables_axis_major(fused)
     for parameter in fused.parameters():
         parameter.requires_grad_(False)
     return fused
@@ -107,11 +110,24 @@ def _fold_laterals(backbone: MinkFPN) -> None:
             continue
         w_lateral = conv.weight[0].double()  # (C_l, C)
         qkv = attention.qkv  # weight (3C, C)
-        projection = nn.Linear(w_lateral.shape[0], qkv.out_features)
+        projection = nn.Linear(w_lateral.shape[0], qkv.out_features).to(qkv.weight)  # its device
         projection.weight.copy_((qkv.weight.double() @ w_lateral.t()).to(qkv.weight.dtype))
         projection.bias.copy_(qkv.bias)
         attention.qkv = projection
         backbone.laterals[i] = nn.Sequential(wrapper)
+
+
+def _store_rpe_tables_axis_major(model: nn.Module) -> None:
+    """Each (L, 3, h, d) RPE table with (3, L, h, d) storage, the same values: its flat (3 L, h, d)
+    form (``RelativePositionTables.flat``, taken on every forward) is then a view, not a copy."""
+    for tables in model.modules():
+        if not isinstance(tables, RelativePositionTables):
+            continue
+        for name in ("query", "key", "value"):
+            table = getattr(tables, name)
+            if table is not None:
+                axis_major = table.detach().transpose(0, 1).contiguous().transpose(0, 1)
+                setattr(tables, name, nn.Parameter(axis_major, requires_grad=False))
 
 
 def _fold_top(backbone: MinkFPN) -> None:
@@ -121,7 +137,7 @@ def _fold_top(backbone: MinkFPN) -> None:
     if type(up) is not SparseConvTranspose:
         return
     w_top = top.weight[0].double()  # (C_top, C)
-    merged = SparseConvTranspose(w_top.shape[0], up.out_channels)
+    merged = SparseConvTranspose(w_top.shape[0], up.out_channels).to(up.weight)  # its device
     merged.algorithm = up.algorithm
     merged.weight.copy_(torch.einsum("ic,kco->kio", w_top, up.weight.double()).to(up.weight.dtype))
     backbone.top = nn.Identity()

@@ -57,11 +57,11 @@ def segments_of(batch: Tensor, batch_size: int) -> Segments:
     n_max = int(counts.max()) if batch_size else 0
     order = torch.argsort(batch, stable=True)
     start = torch.cumsum(counts, 0) - counts
-    sorted_batch = batch[order]
-    slot = torch.arange(batch.shape[0], device=batch.device) - start[sorted_batch]
+    sorted_batch = batch.index_select(0, order)  # index_select: ~2x faster than t[i] on CPU
+    slot = torch.arange(batch.shape[0], device=batch.device) - start.index_select(0, sorted_batch)
     flat_index = sorted_batch * n_max + slot  # (N,) row in the flattened padded tensor
     mask = torch.zeros(batch_size * n_max, dtype=torch.bool, device=batch.device)
-    mask[flat_index] = True
+    mask.index_fill_(0, flat_index, True)
     empty = torch.nonzero(counts == 0).squeeze(1).tolist()
     return Segments(counts, order, flat_index, mask.reshape(batch_size, n_max), n_max, empty)
 
@@ -81,7 +81,8 @@ def pad_by_batch(
     seg = segments_of(batch, batch_size) if segments is None else segments
     n_max = seg.n_max
     padded = values.new_full((seg.batch_size * n_max, *values.shape[1:]), fill)
-    padded = padded.index_put((seg.flat_index,), values[seg.order])  # unique: no accumulation
+    # the slots are distinct: a copy, no accumulation
+    padded = padded.index_copy(0, seg.flat_index, values.index_select(0, seg.order))
     return padded.reshape(seg.batch_size, n_max, *values.shape[1:]), seg.mask
 
 
