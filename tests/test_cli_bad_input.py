@@ -111,6 +111,14 @@ def test_describe_with_an_unknown_format_names_the_file_once(tmp_path):
     assert line.count(str(path)) == 1
 
 
+def test_describe_refuses_an_unknown_voxel_search_in_one_line(tmp_path):
+    path = tmp_path / "scan.bin"
+    np.zeros((4, 4), np.float32).tofile(path)
+    refused(["describe", path, "--voxel-search", "fast", "--model", "helios-s", "--out",
+             tmp_path / "d.npz"], "--voxel-search must be linear or bisect, got 'fast'")
+    assert not (tmp_path / "d.npz").exists()
+
+
 @pytest.mark.parametrize("content", ["[1, 2]", '"a string"', "{not json"])
 def test_demo_refuses_a_dataset_json_that_is_not_an_object(tmp_path, content):
     (tmp_path / "data").mkdir()

@@ -179,3 +179,16 @@ def test_bisect_search_agrees_with_the_linear_walk(rng):
             assert voxel_size_for(xyz, target, "bisect") == voxel_size_for(xyz, target, "linear")
     with pytest.raises(ValueError, match="search must be"):
         voxel_size_for(xyz, 8192, "fast")
+
+
+def test_model_input_with_the_bisect_search_equals_the_walk_on_a_real_raw_scan(real_file):
+    from helios_lpr.io import load_scan
+    from helios_lpr.io.model_input import to_model_input
+
+    scan_m = load_scan(real_file("helipr_avia/000000.bin"), "avia")  # 12k raw points
+    walk = to_model_input(scan_m, np.random.default_rng(0))
+    bisect = to_model_input(scan_m, np.random.default_rng(0), voxel_search="bisect")
+    assert walk.shape == (8192, 3)
+    np.testing.assert_array_equal(bisect, walk)
+    with pytest.raises(ValueError, match="search must be 'linear' or 'bisect'"):
+        to_model_input(scan_m, np.random.default_rng(0), voxel_search="fast")

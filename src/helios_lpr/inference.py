@@ -32,6 +32,7 @@ def describe(
     progress: bool = False,
     sources: Sequence[str] | None = None,
     amp: str | bool = "auto",
+    voxel_search: str = "linear",
 ) -> np.ndarray:
     """(B,) clouds (N_i, 3|4) in metres, sensor frame -> (B, D) float32 descriptors.
 
@@ -39,7 +40,8 @@ def describe(
     after); ``rng`` draws the padding points of short clouds (default: seed 0, so reruns are
     identical). ``sources`` (file names) only improve error messages. A scan's descriptor does not
     depend on the other scans of its batch. ``amp``: bf16 autocast, "auto" (CUDA with bf16, CPUs
-    with AMX), "on" or "off" (``helios_lpr.model.precision``).
+    with AMX), "on" or "off" (``helios_lpr.model.precision``). ``voxel_search``: "linear" (the
+    toolbox's voxel-size walk) or "bisect" (faster, as ``helios prepare``; ``to_model_input``).
     """
     from helios_lpr.model.precision import amp_enabled, bf16_autocast
 
@@ -51,7 +53,10 @@ def describe(
     device = torch.device(device)
     use_amp = amp_enabled(amp, device)
     names = list(sources) if sources is not None else [None] * len(scans_m)
-    inputs = [to_model_input(s, rng, preprocess, n) for s, n in zip(scans_m, names, strict=True)]
+    inputs = [
+        to_model_input(s, rng, preprocess, n, voxel_search)
+        for s, n in zip(scans_m, names, strict=True)
+    ]
     dim = int(getattr(model, "descriptor_dim", 0))
     chunks: list[np.ndarray] = []
     was_training = model.training

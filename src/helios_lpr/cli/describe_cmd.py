@@ -70,6 +70,12 @@ def describe_cmd(
         help="With a model name: simhelipr (the weights shipped in the package) or a .safetensors "
         "weights file (helios_lpr.model.checkpoint.export_weights).",
     ),
+    voxel_search: str = typer.Option(
+        "linear",
+        "--voxel-search",
+        help="Voxel-size search of the preprocessing: linear (the toolbox's walk) or bisect "
+        "(faster, as helios prepare; the same output on the real samples).",
+    ),
     amp: str = typer.Option(
         "auto",
         "--amp",
@@ -88,7 +94,8 @@ def describe_cmd(
       helios describe a.bin b.bin --fmt avia --model runs/latest --device cuda --batch-size 64\n
       helios describe data/test/Town*/LiDAR/*.bin --model runs/helios-s --out town.npz;
       helios evaluate data/test --place Town --descriptors town.npz\n
-      helios describe scans/*.bin --model helios-s --weights simhelipr --amp off
+      helios describe scans/*.bin --model helios-s --weights simhelipr --amp off\n
+      helios describe raw/*.bin --fmt aeva --model helios-s --voxel-search bisect
     """
     import numpy as np
 
@@ -101,6 +108,8 @@ def describe_cmd(
     try:
         if amp not in ("auto", "on", "off"):
             raise ValueError(f"--amp must be auto, on or off, got {amp!r}")
+        if voxel_search not in ("linear", "bisect"):
+            raise ValueError(f"--voxel-search must be linear or bisect, got {voxel_search!r}")
         net, label, untrained = _load_model(model, torch_device, weights)
         net = fused_if_helios(net)  # BN, lateral and top convs folded (model/fuse.py)
         apply_conv_backend(net, conv_backend, torch_device)
@@ -129,6 +138,7 @@ def describe_cmd(
             progress=progress,
             sources=[str(p) for p in files],
             amp=amp,
+            voxel_search=voxel_search,
         )
     except ValueError as exc:
         fail(str(exc))

@@ -104,12 +104,13 @@ class OnnxDescriber:
         scans_m: Sequence[np.ndarray],
         preprocess: bool = True,
         rng: np.random.Generator | None = None,
+        voxel_search: str = "linear",
     ) -> np.ndarray:
         """(B,) clouds (N_i, 3|4) in metres -> (B, D) float32, as ``inference.describe``."""
         from helios_lpr.io.model_input import to_model_input
 
         rng = np.random.default_rng(0) if rng is None else rng
-        inputs = [to_model_input(s, rng, preprocess) for s in scans_m]
+        inputs = [to_model_input(s, rng, preprocess, voxel_search=voxel_search) for s in scans_m]
         if not inputs:
             return np.zeros((0, self.descriptor_dim), dtype=np.float32)
         return np.stack([self.describe_points(p) for p in inputs]).astype(np.float32)

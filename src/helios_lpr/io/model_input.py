@@ -12,13 +12,19 @@ READY_LIMIT_M = 1.0e4  # --no-preprocess: farther points are a unit or format er
 
 
 def to_model_input(
-    scan_m: np.ndarray, rng: np.random.Generator, preprocess: bool = True, source: str | None = None
+    scan_m: np.ndarray,
+    rng: np.random.Generator,
+    preprocess: bool = True,
+    source: str | None = None,
+    voxel_search: str = "linear",
 ) -> np.ndarray:
     """(N, 3|4) metres -> (M, 3) float32 benchmark units.
 
     With ``preprocess`` the benchmark steps run (crop 100 m, 8192 points, / 100), except for scans
     that already are 8192 points within 100 m (benchmark files): downsampling them again would
-    change them.
+    change them. ``voxel_search``: the target-size search of ``to_benchmark``, "linear" (the
+    toolbox's walk, the default) or "bisect" (as ``helios prepare`` uses: the same output on the
+    real samples, 1.3-6.6x faster; the walk takes 60-210 ms on a raw scan, docs/BENCHMARKS.md).
     """
     points = np.asarray(scan_m)
     if points.ndim != 2 or points.shape[1] not in (3, 4):
@@ -43,6 +49,7 @@ def to_model_input(
         scale_m=BENCHMARK_SCALE_M,
         intensity_full_scale=1.0,
         source=source,
+        search=voxel_search,
     )  # (8192, 4) in /100 units
     return np.ascontiguousarray(bench[:, :3], dtype=np.float32)
 
