@@ -38,6 +38,7 @@ import torch
 
 from helios_lpr.inference import to_model_input
 from helios_lpr.model import build_model
+from helios_lpr.model.fuse import fuse_for_inference
 from helios_lpr.model.quantize import quantize
 from helios_lpr.model.sparse import (
     SparseConv,
@@ -257,13 +258,11 @@ def extract_reference(rev: str, folder: str) -> tuple[str, str]:
     return rev, package
 
 
-def fused_against_unfused(model, scans, repeats: int) -> str:
-    """``fuse_for_inference(model)`` (what ``helios describe`` and the place database run)
-    interleaved with ``model`` scan by scan: medians, same-scan ratio, smallest cosine."""
+def fused_against_unfused(model, fused, scans, repeats: int) -> str:
+    """``fused`` = ``fuse_for_inference(model)`` (what ``helios describe`` and the place database
+    run) interleaved with ``model`` scan by scan: medians, same-scan ratio, smallest cosine."""
     from compare_inprocess import interleave
-    from helios_lpr.model.fuse import fuse_for_inference
 
-    fused = fuse_for_inference(model)
     times = interleave({"unfused": model, "fused": fused}, scans, repeats)
     ratio = statistics.median(
         a / b for a, b in zip(times["fused"], times["unfused"], strict=True)
@@ -279,16 +278,16 @@ def fused_against_unfused(model, scans, repeats: int) -> str:
     )
 
 
-def against_reference(model, name: str, reference: tuple[str, str], args, scans) -> str:
+def against_reference(
+    model, fused, name: str, reference: tuple[str, str], args, scans
+) -> str:
     """Interleaved forwards of the reference revision's ``name``, ``model`` and its fused copy
-    (same seed)."""
+    ``fused`` (same seed)."""
     from compare_inprocess import interleave
-    from helios_lpr.model.fuse import fuse_for_inference
 
     rev, package = reference
     torch.manual_seed(0)
     theirs = importlib.import_module(f"{package}.model").build_model(name).eval()
-    fused = fuse_for_inference(model)
     times = interleave({rev: theirs, "this": model, "fused": fused}, scans, args.repeats)
 
     def ratio(label: str) -> float:
@@ -381,10 +380,11 @@ def main() -> None:
             print(f"{'':9s} ratio naive / auto: {med:.2f}x median, {low:.2f}x min")
         if args.maps:
             print(f"{'':9s} {maps_summary(time_maps(model, scans, args.repeats, sync, clock))}")
+        fused = fuse_for_inference(model)
         if device.type == "cpu" and args.clock == "wall":
-            print(f"{'':9s} {fused_against_unfused(model, scans, args.repeats)}")
+            print(f"{'':9s} {fused_against_unfused(model, fused, scans, args.repeats)}")
         if reference is not None:
-            print(f"{'':9s} {against_reference(model, name, reference, args, scans)}")
+            print(f"{'':9s} {against_reference(model, fused, name, reference, args, scans)}")
         if args.amp:
             from helios_lpr.model.precision import amp_enabled
 

@@ -20,23 +20,14 @@ from helios_lpr.deploy.numpy_maps import LEVELS, MAPS_LAYOUT, TOP_DOWN
 from helios_lpr.model.attention import LocalSphericalAttention, RelativePositionTables
 from helios_lpr.model.backbone import ResidualBlock, SparseAttention
 from helios_lpr.model.segment import Segments
+from helios_lpr.model.sparse import gather_rows
 from helios_lpr.model.windows import RPE_BINS
-
-
-def _rows(table: Tensor, index: Tensor) -> Tensor:
-    """table[index] for an integer index tensor of any shape -> (*index.shape, *table.shape[1:]).
-
-    A flat index_select exports as ONNX Gather; ``table[index]`` exports as GatherND, which
-    onnxruntime runs several times slower on CPU (23 % of the core's kernel time, measured).
-    """
-    flat = table.reshape(table.shape[0], -1).index_select(0, index.reshape(-1))
-    return flat.reshape(*index.shape, *table.shape[1:])
 
 
 def _conv(feats: Tensor, weight: Tensor, nbr: Tensor) -> Tensor:
     """(N_in, C_in), (K, C_in, C_out), (N_out, K) rows (N_in = none) -> (N_out, C_out)."""
     padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])])  # zero row for absent ones
-    cols = _rows(padded, nbr).reshape(nbr.shape[0], -1)  # (N_out, K C_in)
+    cols = gather_rows(padded, nbr).reshape(nbr.shape[0], -1)  # (N_out, K C_in)
     return cols @ weight.reshape(-1, weight.shape[2])
 
 
@@ -61,19 +52,19 @@ def _branch(
     n, h, _ = q.shape
     s = keys.shape[1]
     tq, tk, tv = (tables.flat(t) for t in (tables.query, tables.key, tables.value))  # (3L, h, d)
-    kk, vv = _rows(k, keys), _rows(v, keys)  # (N, S, h, d)
+    kk, vv = gather_rows(k, keys), gather_rows(v, keys)  # (N, S, h, d)
     # products as MatMul / Mul + ReduceSum rather than Einsum: onnxruntime's CPU Einsum cost 20 %
     # of the core's kernel time (measured)
     score = (kk * q[:, None]).sum(-1)  # (N, S, h)
     flat_rows = rows.reshape(n, 1, s * 3).expand(n, h, s * 3)
     q_table = _per_head(q, tq)  # (N, h, 3L)
     bias_q = q_table.gather(2, flat_rows).reshape(n, h, s, 3).sum(-1).transpose(1, 2)  # (N,S,h)
-    k_table = _rows(_per_head(k, tk), keys)  # (N, S, h, 3L)
+    k_table = gather_rows(_per_head(k, tk), keys)  # (N, S, h, 3L)
     key_rows = rows[:, :, None, :].expand(n, s, h, 3)
     bias_k = k_table.gather(3, key_rows).sum(-1)  # (N, S, h)
     score = (score + bias_q + bias_k).masked_fill(~mask[:, :, None], -torch.inf)
     p = torch.softmax(score, dim=1)  # over the S keys
-    values = vv + _rows(tv, rows).sum(2)  # (N, S, h, d): v_j + sum_a Tv[r_a(i, j), a]
+    values = vv + gather_rows(tv, rows).sum(2)  # (N, S, h, d): v_j + sum_a Tv[r_a(i, j), a]
     return (p[..., None] * values).sum(1)  # (N, h, d)
 
 
@@ -174,16 +165,11 @@ class DenseCore(nn.Module):
             x = x @ bb.top.weight[0]
         for i, (up, lateral) in enumerate(zip(bb.up, bb.laterals, strict=True)):
             source = LEVELS - 2 - i
-            finer = levels[source]
+            side = levels[source]
             x = _conv(x, up.weight, named[f"up{i}"])
-            if len(lateral) == 1:  # fused: the lateral conv is inside the attention's qkv
-                side = _mixer(lateral[0], finer, attention_maps[source], 2 ** (source + 1))
-            else:
-                side = _mixer(
-                    lateral[1], finer @ lateral[0].weight[0], attention_maps[source],
-                    2 ** (source + 1),
-                )  # fmt: skip
-            x = x + side
+            if len(lateral) == 2:  # the 1x1 conv, then attention (fused: the conv is in its qkv)
+                side = _conv_of(lateral[0], side)
+            x = x + _mixer(lateral[-1], side, attention_maps[source], 2 ** (source + 1))
         return self._aggregate(x)
 
     def _aggregate(self, feats: Tensor) -> Tensor:

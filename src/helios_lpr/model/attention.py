@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from helios_lpr.model.sparse import SparseTensor
+from helios_lpr.model.sparse import SparseTensor, gather_rows
 from helios_lpr.model.windows import (
     Bucketing,
     CubicWindows,
@@ -331,9 +331,7 @@ def _small_windows_rpe(
     """RPE by gathering each pair's table rows: (W, S, S, h, d) per table, cheap for small S."""
 
     def pair_rows(table: Tensor) -> Tensor:
-        # index_select on the (U, h d) view: ~2x faster than table[rpe] on CPU (measured)
-        rows = table.reshape(table.shape[0], -1).index_select(0, rpe.reshape(-1))
-        rows = rows.view(*rpe.shape, *table.shape[1:])  # (W, S, S, 3, h, d)
+        rows = gather_rows(table, rpe)  # (W, S, S, 3, h, d)
         return rows.sum(3).permute(0, 3, 1, 2, 4)  # -> (W, h, i, j, d)
 
     bias = (qb.unsqueeze(3) * pair_rows(flat[0])).sum(-1)  # q_i . Tq[r(i, j)]: (W, h, i, j)

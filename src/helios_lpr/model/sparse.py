@@ -125,6 +125,19 @@ def sorted_unique(keys: torch.Tensor) -> torch.Tensor:
     return torch.unique_consecutive(torch.from_numpy(np.sort(keys.numpy())))
 
 
+def gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """table[index] for an integer index of any shape -> (*index.shape, *table.shape[1:]).
+
+    One index_select on a flat (rows, row width) view, 1-D for rows of one element: on CPU about
+    2x faster than table[index] (aten::index), 3-5x for one-element rows (measured,
+    docs/BENCHMARKS.md). It also exports as ONNX Gather, where table[index] exports as GatherND,
+    which onnxruntime runs several times slower on CPU (the dense core, deploy/core.py).
+    """
+    width = math.prod(table.shape[1:])
+    flat = table.reshape(-1) if width == 1 else table.reshape(table.shape[0], width)
+    return flat.index_select(0, index.reshape(-1)).reshape(*index.shape, *table.shape[1:])
+
+
 def _offset_keys(offsets: torch.Tensor) -> torch.Tensor:
     """(K, 3) int64 xyz offsets -> (K,) key increments (valid while no field over/underflows)."""
     return (offsets[:, 0] << (2 * _AXIS_BITS)) + (offsets[:, 1] << _AXIS_BITS) + offsets[:, 2]
@@ -410,10 +423,8 @@ class _GatherGemm(torch.autograd.Function):
         padded = torch.cat([f, f.new_zeros(1, c_in)])  # (N_in + 1, C_in)
         w2d = weight.to(dtype).reshape(k * c_in, c_out)
         out = f.new_empty(n_out, c_out)
-        # one input channel (the stem): a 1-D gather, 3-5x faster than rows of one element
-        source = padded.view(-1) if c_in == 1 else padded
         for rows in _row_chunks(n_out, k * c_in):
-            cols = source.index_select(0, nbr[rows].reshape(-1)).view(-1, k * c_in)  # (n, K C_in)
+            cols = gather_rows(padded, nbr[rows]).view(-1, k * c_in)  # (n, K C_in)
             torch.mm(cols, w2d, out=out[rows])
         ctx.save_for_backward(feats, weight, nbr)
         ctx.dtype = dtype

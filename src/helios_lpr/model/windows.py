@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from helios_lpr.model import sptr_arithmetic as sptr
+from helios_lpr.model.sparse import gather_rows
 
 RPE_BINS = 24  # bins per window axis (quant in [0, 23])
 CUBIC_TABLE_ROWS = 2 * RPE_BINS - 1  # relative index quant_i - quant_j + 23 in [0, 46]
@@ -265,7 +266,7 @@ def _assign_rpe(plan: WindowPlan, rows: Tensor, table_rows: int) -> None:
     present.index_fill_(0, flat.reshape(-1), True)  # a presence mask, not a sort: rows come sorted
     used = present.nonzero().squeeze(1)  # (U,)
     rank = torch.cumsum(present, 0) - 1
-    compact = rank.index_select(0, flat.reshape(-1)).view_as(flat)  # (P, 3) rank among used rows
+    compact = gather_rows(rank, flat)  # (P, 3) rank among the used rows
     sizes = [b.tokens.shape[0] * b.tokens.shape[1] ** 2 for b in plan.buckets]
     for bucket, part in zip(plan.buckets, compact.split(sizes), strict=True):
         w, s = bucket.tokens.shape
