@@ -99,7 +99,7 @@ def conv_inputs(rng: np.random.Generator) -> dict[str, np.ndarray]:
         maps = model.build_maps([scan])
     nbr = maps.voxels.cache["parent_cache"]["subm3"]  # (N, 27) at stride 2
     n = nbr.shape[0]
-    in_rows, out_rows, counts = _pairs(nbr, n)
+    in_rows, out_rows, counts, _ = _pairs(nbr, n)
     starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     positions = np.full(nbr.shape, in_rows.numel(), dtype=np.int64)  # pair of (row, offset)
     offset = np.repeat(np.arange(nbr.shape[1]), counts)

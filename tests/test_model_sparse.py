@@ -158,6 +158,46 @@ def test_custom_autograd_conv_passes_gradcheck(algorithm):
     assert torch.autograd.gradcheck(f, (feats, conv.weight))
 
 
+def test_submanifold_pairs_apply_the_centre_offset_as_one_dense_product():
+    from helios_lpr.model.sparse import _pairs
+
+    gen = torch.Generator().manual_seed(15)
+    x = _random_sparse(gen, n=60, channels=3)
+    nbr = submanifold_map(x, 3)
+    pairs = _pairs(nbr, x.coords.shape[0], identity=13)
+    full = _pairs(nbr, x.coords.shape[0])
+    assert pairs.identity == 13 and full.identity is None
+    assert pairs.counts[13] == 0 and full.counts[13] == x.coords.shape[0]
+    assert pairs.in_rows.numel() == full.in_rows.numel() - x.coords.shape[0]
+    conv = SparseConv(3, 4, 3).double()
+    feats = x.feats.clone().requires_grad_(True)
+
+    def f(feats, weight):
+        return apply_kernel_map(feats, weight, nbr, "grouped", pairs=pairs)
+
+    assert torch.autograd.gradcheck(f, (feats, conv.weight))
+    reference = apply_kernel_map(x.feats, conv.weight, nbr, "naive")
+    torch.testing.assert_close(f(x.feats, conv.weight), reference, rtol=1e-12, atol=1e-12)
+
+
+def test_pairs_keep_an_offset_that_does_not_map_every_row_onto_itself():
+    from helios_lpr.model.sparse import _pairs
+
+    gen = torch.Generator().manual_seed(16)
+    x = _random_sparse(gen, n=40, channels=2)
+    nbr = submanifold_map(x, 3).clone()
+    nbr[5, 13] = x.coords.shape[0]  # one row without its centre: not an identity offset
+    pairs = _pairs(nbr, x.coords.shape[0], identity=13)
+    assert pairs.identity is None and pairs.counts[13] == x.coords.shape[0] - 1
+    weight = torch.randn(27, 2, 3, generator=gen, dtype=torch.float64)
+    torch.testing.assert_close(
+        apply_kernel_map(x.feats, weight, nbr, "grouped", pairs=pairs),
+        apply_kernel_map(x.feats, weight, nbr, "naive"),
+        rtol=1e-12,
+        atol=1e-12,
+    )
+
+
 def test_gemm_conv_in_chunks_matches_one_chunk(monkeypatch):
     import helios_lpr.model.sparse as sparse
 

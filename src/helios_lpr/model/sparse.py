@@ -12,7 +12,8 @@ Algorithms that evaluate a table (``SparseConv.algorithm``):
   do one GEMM; fastest when that matrix is small (the stem on 1 channel, coarse levels);
 - ``"grouped"``: only the existing pairs, sorted by offset: one gather, one mm per offset on
   contiguous slices, one ``index_add_``; fastest on the fine levels where 60-80 % of the neighbours
-  are empty;
+  are empty. A submanifold table's centre offset (every voxel feeds itself) is one dense product
+  that starts the sum, without gather or scatter;
 - ``"auto"`` (default): "gemm" or "grouped" by size;
 - ``"naive"``: the reference, one gather + mm + ``index_add`` per kernel offset in plain autograd.
   "gemm" and "grouped" are custom autograd functions that recompute the gather in backward instead
@@ -23,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -285,7 +286,7 @@ def up_map(coarse: SparseTensor, fine: SparseTensor) -> torch.Tensor:
 
 def cached_up_map(
     coarse: SparseTensor, fine: SparseTensor, with_pairs: bool
-) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, list[int]] | None]:
+) -> tuple[torch.Tensor, Pairs | None]:
     """``up_map(coarse, fine)`` and (``with_pairs``) its offset-sorted pairs, kept in fine's
     cache while the coarse voxels are the same coordinate tensor."""
     entry = fine.cache.get("up")
@@ -461,19 +462,36 @@ class _GatherGemm(torch.autograd.Function):
         return grad_feats, grad_weight, None, None
 
 
+class Pairs(NamedTuple):
+    """A neighbour table as its existing (input, output) pairs, sorted by kernel offset.
+
+    in_rows, out_rows: (P,) int64; counts[k]: the pairs of offset k (contiguous, in order).
+    identity: the offset whose pairs are (i, i) for every row (a submanifold conv's centre), left
+    out of the lists (count 0) and applied as one dense product; None where there is none.
+    """
+
+    in_rows: torch.Tensor
+    out_rows: torch.Tensor
+    counts: list[int]
+    identity: int | None = None
+
+
 class _GroupedPairs(torch.autograd.Function):
     """Only the existing (input, output) pairs: one gather, one mm per offset on slices, one
     scatter-add.
 
     Pairs are sorted by kernel offset (``counts[k]`` pairs each), so each offset's rows are a
-    contiguous slice of the gathered matrix. The gather is recomputed in backward instead of being
-    stored. Products run in ``dtype``, the scatter-adds in fp32 for half-precision ``dtype``.
+    contiguous slice of the gathered matrix. The identity offset (``Pairs.identity``) needs neither
+    gather nor scatter: its product over all rows starts the sum. The gather is recomputed in
+    backward instead of being stored. Products run in ``dtype``, the scatter-adds in fp32 for
+    half-precision ``dtype``.
     """
 
     @staticmethod
-    def forward(ctx, feats, weight, in_rows, out_rows, counts: list[int], n_out: int, dtype):
+    def forward(ctx, feats, weight, in_rows, out_rows, counts, identity, n_out: int, dtype):
         w = weight.to(dtype)
-        gathered = feats.to(dtype).index_select(0, in_rows)  # (P, C_in)
+        f = feats.to(dtype)
+        gathered = f.index_select(0, in_rows)  # (P, C_in)
         products = gathered.new_empty(in_rows.numel(), weight.shape[2])  # (P, C_out)
         # the offsets' row blocks as views made in one call each (a Python slice per offset
         # costs more than the small products at coarse strides)
@@ -483,20 +501,25 @@ class _GroupedPairs(torch.autograd.Function):
             if rows.shape[0]:
                 torch.mm(rows, w_k, out=out_rows_k)
         accumulate = _accumulation_dtype(dtype)
-        out = products.new_zeros(n_out, weight.shape[2], dtype=accumulate)
+        if identity is None:
+            out = products.new_zeros(n_out, weight.shape[2], dtype=accumulate)
+        else:  # every row feeds itself: (N, C_in) @ (C_in, C_out), no gather, no scatter
+            out = torch.mm(f, w[identity]).to(accumulate)
         out = out.index_add_(0, out_rows, products.to(accumulate)).to(dtype)  # (N_out, C_out)
         ctx.save_for_backward(feats, weight, in_rows, out_rows)
-        ctx.counts, ctx.dtype = counts, dtype
+        ctx.counts, ctx.identity, ctx.dtype = counts, identity, dtype
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
         feats, weight, in_rows, out_rows = ctx.saved_tensors
-        dtype = ctx.dtype
+        dtype, identity = ctx.dtype, ctx.identity
         w = weight.to(dtype)
-        grad_products = grad_out.to(dtype).index_select(0, out_rows)  # (P, C_out)
+        grad_out = grad_out.to(dtype)
+        grad_products = grad_out.index_select(0, out_rows)  # (P, C_out)
         need_feats, need_weight = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        gathered = feats.to(dtype).index_select(0, in_rows) if need_weight else None  # (P, C_in)
+        f = feats.to(dtype)
+        gathered = f.index_select(0, in_rows) if need_weight else None  # (P, C_in)
         grad_gathered = (
             grad_products.new_empty(in_rows.numel(), weight.shape[1]) if need_feats else None
         )
@@ -507,6 +530,8 @@ class _GroupedPairs(torch.autograd.Function):
             for k, (rows, grad_rows) in enumerate(zip(gathered.split(counts), blocks, strict=True)):
                 if rows.shape[0]:
                     grad_weight[k] = torch.mm(rows.t(), grad_rows)
+            if identity is not None:
+                grad_weight[identity] = torch.mm(f.t(), grad_out)
         if grad_gathered is not None:
             for grad_rows, w_k, out in zip(
                 blocks, w.unbind(0), grad_gathered.split(counts), strict=True
@@ -516,22 +541,35 @@ class _GroupedPairs(torch.autograd.Function):
         grad_feats = None
         if grad_gathered is not None:
             accumulate = _accumulation_dtype(dtype)
-            grad_feats = torch.zeros(feats.shape, dtype=accumulate, device=feats.device)
+            if identity is None:
+                grad_feats = torch.zeros(feats.shape, dtype=accumulate, device=feats.device)
+            else:
+                grad_feats = torch.mm(grad_out, w[identity].t()).to(accumulate)
             grad_feats = grad_feats.index_add_(0, in_rows, grad_gathered.to(accumulate))
             grad_feats = grad_feats.to(feats.dtype)
-        return grad_feats, grad_weight, None, None, None, None, None
+        return grad_feats, grad_weight, None, None, None, None, None, None
 
 
-def _pairs(nbr: torch.Tensor, n_in: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
-    """(N_out, K) table -> (input rows, output rows) of the existing pairs sorted by offset, and the
-    pair count of each offset."""
-    valid_t = (nbr < n_in).t()  # (K, N_out)
+def _pairs(nbr: torch.Tensor, n_in: int, identity: int | None = None) -> Pairs:
+    """(N_out, K) table -> its existing pairs sorted by offset (then output row).
+
+    ``identity``: an offset that may map every row onto itself (a submanifold table's centre,
+    ``n_in`` = N_out); checked once here, and left out of the lists when it does.
+    """
+    if identity is not None:
+        rows = torch.arange(nbr.shape[0], device=nbr.device)
+        if nbr.shape[0] != n_in or not torch.equal(nbr[:, identity], rows):
+            identity = None
+    valid = nbr < n_in  # (N_out, K)
+    if identity is not None:
+        valid[:, identity] = False
+    valid_t = valid.t()  # (K, N_out)
     offset, out_rows = valid_t.nonzero(
         as_tuple=True
     )  # row-major: sorted by offset, then output row
     in_rows = nbr.reshape(-1).index_select(0, out_rows * nbr.shape[1] + offset)  # nbr[o, k]
     counts = valid_t.sum(dim=1).tolist()
-    return in_rows, out_rows, counts
+    return Pairs(in_rows, out_rows, counts, identity)
 
 
 def apply_kernel_map(
@@ -539,7 +577,7 @@ def apply_kernel_map(
     weight: torch.Tensor,
     nbr: torch.Tensor,
     algorithm: str = "auto",
-    pairs: tuple[torch.Tensor, torch.Tensor, list[int]] | None = None,
+    pairs: Pairs | None = None,
 ) -> torch.Tensor:
     """(N_in, C_in) features, (K, C_in, C_out) weights, (N_out, K) table -> (N_out, C_out).
 
@@ -553,13 +591,14 @@ def apply_kernel_map(
             algorithm = "gemm"
         else:
             pairs = _pairs(nbr, feats.shape[0]) if pairs is None else pairs
-            dense = pairs[0].numel() >= _AUTO_GEMM_MIN_DENSITY * nbr.numel()
+            present = pairs.in_rows.numel() + (0 if pairs.identity is None else nbr.shape[0])
+            dense = present >= _AUTO_GEMM_MIN_DENSITY * nbr.numel()
             algorithm = "gemm" if dense else "grouped"
     if algorithm == "gemm":
         return _GatherGemm.apply(feats, weight, nbr, dtype)
     if algorithm == "grouped":
-        in_rows, out_rows, counts = _pairs(nbr, feats.shape[0]) if pairs is None else pairs
-        return _GroupedPairs.apply(feats, weight, in_rows, out_rows, counts, nbr.shape[0], dtype)
+        pairs = _pairs(nbr, feats.shape[0]) if pairs is None else pairs
+        return _GroupedPairs.apply(feats, weight, *pairs[:3], pairs.identity, nbr.shape[0], dtype)
     if algorithm == "naive":
         return _naive_kernel_map(feats.to(dtype), weight.to(dtype), nbr)
     raise ValueError(f"unknown sparse conv algorithm {algorithm!r}; choose one of {ALGORITHMS}")
@@ -656,7 +695,9 @@ class SparseConv(nn.Module):
         if self.algorithm == "auto" and self.in_channels <= _AUTO_GEMM_MAX_CHANNELS:
             return None  # "auto" takes the dense GEMM here and needs no pairs
         if f"{name}_pairs" not in x.cache:
-            x.cache[f"{name}_pairs"] = _pairs(nbr, x.coords.shape[0])
+            # a submanifold table's centre offset maps every voxel onto itself
+            centre = nbr.shape[1] // 2 if self.stride == 1 else None
+            x.cache[f"{name}_pairs"] = _pairs(nbr, x.coords.shape[0], centre)
         return x.cache[f"{name}_pairs"]
 
     def extra_repr(self) -> str:
