@@ -597,8 +597,10 @@ def apply_kernel_map(
     if algorithm == "gemm":
         return _GatherGemm.apply(feats, weight, nbr, dtype)
     if algorithm == "grouped":
-        pairs = _pairs(nbr, feats.shape[0]) if pairs is None else pairs
-        return _GroupedPairs.apply(feats, weight, *pairs[:3], pairs.identity, nbr.shape[0], dtype)
+        p = _pairs(nbr, feats.shape[0]) if pairs is None else pairs
+        return _GroupedPairs.apply(
+            feats, weight, p.in_rows, p.out_rows, p.counts, p.identity, nbr.shape[0], dtype
+        )
     if algorithm == "naive":
         return _naive_kernel_map(feats.to(dtype), weight.to(dtype), nbr)
     raise ValueError(f"unknown sparse conv algorithm {algorithm!r}; choose one of {ALGORITHMS}")
