@@ -518,7 +518,7 @@ class _GroupedPairs(torch.autograd.Function):
         grad_out = grad_out.to(dtype)
         grad_products = grad_out.index_select(0, out_rows)  # (P, C_out)
         need_feats, need_weight = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        f = feats.to(dtype)
+        f = feats.to(dtype) if need_weight else None  # only the weight gradients read it
         gathered = f.index_select(0, in_rows) if need_weight else None  # (P, C_in)
         grad_gathered = (
             grad_products.new_empty(in_rows.numel(), weight.shape[1]) if need_feats else None
